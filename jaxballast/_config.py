@@ -70,6 +70,7 @@ class Capacity:
 
     - `pairs`: capacity of the grain-grain candidate pair list.
     - `cell`: grains one grid cell can hold.
+    - `contacts`: capacity of the compact list of active vertex contacts.
     - `skin`: extra distance (m) added to the pair cutoff so the list stays valid while grains
       move; it is rebuilt once any grain has moved more than ``skin / 2``.
     """
@@ -77,20 +78,27 @@ class Capacity:
     pairs: int = 1024
     cell: int = 8
     skin: float = 0.005
+    contacts: int = 2048
 
     def __post_init__(self):
-        for name in ("pairs", "cell"):
+        for name in ("pairs", "cell", "contacts"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"Capacity.{name} must be an integer >= 1; got {value!r}")
         if not (math.isfinite(self.skin) and self.skin > 0):
             raise ValueError(f"Capacity.skin must be a finite length > 0 (m); got {self.skin!r}")
 
-    def grown(self, pairs_needed: int = 0, cell_needed: int = 0) -> Capacity:
+    def grown(
+        self, pairs_needed: int = 0, cell_needed: int = 0, contacts_needed: int = 0
+    ) -> Capacity:
         """A capacity at least 1.5x the one needed, for a retry after overflow."""
-        pairs = max(self.pairs, int(1.5 * pairs_needed) + 16)
-        cell = max(self.cell, int(1.5 * cell_needed) + 2)
-        return dataclasses.replace(self, pairs=pairs, cell=cell)
+        grow = lambda have, need, extra: have if need <= have else int(1.5 * need) + extra
+        return dataclasses.replace(
+            self,
+            pairs=grow(self.pairs, pairs_needed, 16),
+            cell=grow(self.cell, cell_needed, 2),
+            contacts=grow(self.contacts, contacts_needed, 32),
+        )
 
 
 class Params(eqx.Module):

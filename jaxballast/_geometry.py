@@ -26,6 +26,8 @@ __all__ = [
     "pack_shapes",
     "world_vertices",
     "rotation",
+    "chamfer",
+    "interior_angles",
 ]
 
 _EPS_LEN = 1e-12
@@ -124,7 +126,7 @@ def vertex_tables(vertices: np.ndarray, zone_fraction: float = 0.2) -> dict[str,
     ``length`` (m), ``normal`` (outward normal of edge k, ``-perp(e)``), ``bisector`` (outer
     bisector at vertex k, ``normalize(n_{k-1} + n_k)``), ``convex`` (vertex k convex),
     ``depth`` (zone depth of edge k: ``zone_fraction`` times the circumradius, capped at a
-    third of the edge's smaller end-to-opposite distance for non-convex polygons), and the
+    third of the local thickness behind the edge), and the
     ``*_next`` copies of vertex k+1's bisector and convexity.
     """
     rho = np.asarray(vertices, dtype=float)
@@ -142,8 +144,7 @@ def vertex_tables(vertices: np.ndarray, zone_fraction: float = 0.2) -> dict[str,
     convex = _cross(prev_e, e) >= -1e-12
     radius = float(np.linalg.norm(rho, axis=1).max())
     depth = np.full(len(rho), zone_fraction * radius)
-    if not np.all(convex):
-        depth = np.minimum(depth, _thickness_cap(rho, e, normal))
+    depth = np.minimum(depth, _thickness_cap(rho, e, normal))
     return {
         "rho": rho,
         "e": e,
@@ -170,7 +171,7 @@ def _thickness_cap(rho, e, normal) -> np.ndarray:
         others = [j for j in range(n) if j not in (k, (k + 1) % n)]
         mask = np.zeros(n, bool)
         mask[others] = True
-        mask &= (t > 0) & (t < length) & (depth_in > 1e-12)
+        mask &= (t >= 0) & (t <= length) & (depth_in > 1e-12)
         if mask.any():
             cap[k] = depth_in[mask].min() / 3.0
     return cap
@@ -305,3 +306,118 @@ def world_vertices(shapes: Shapes, q: Float[Array, "bodies 3"]) -> Float[Array, 
     """World coordinates (m) of every (padded) vertex for poses ``q = (x, y, phi)``."""
     rot = rotation(q[:, 2])
     return jnp.einsum("bij,bvj->bvi", rot, shapes.rho) + q[:, None, :2]
+
+
+# --- chamfering (paper: sharp corners are cut near the vertex; numerics.md §3.3) -------------
+
+_CHAMFER_PASSES = 6
+_CHAMFER_MAX_SHARE = 0.45  # the most of an adjacent edge one cut may take
+_CHAMFER_SHRINKS = 12  # halvings of a cut that would swallow another vertex before giving up
+
+
+def chamfer(
+    vertices: np.ndarray,
+    min_angle_deg: float = 70.0,
+    cut: float | None = None,
+    cut_fraction: float = 0.15,
+) -> np.ndarray:
+    """Cut every convex corner sharper than ``min_angle_deg``: the vertex is replaced by two
+    vertices set back along both adjacent edges.
+
+    A corner of interior angle ``theta`` becomes two corners of ``(180 + theta) / 2`` degrees,
+    so one pass suffices for thresholds up to 90 degrees; the cut is repeated (at most
+    6 passes) until no interior angle is below the threshold. Reflex vertices are never cut.
+    A cut that would swallow another vertex of a non-convex polygon is halved until it does
+    not (the corner is left as it is if that fails).
+
+    **Arguments:**
+
+    - `vertices`: ``(n, 2)`` simple polygon (m), any orientation.
+    - `min_angle_deg`: threshold interior angle (degrees), in (0, 180).
+    - `cut`: set-back distance along each adjacent edge (m), > 0; default
+      ``cut_fraction`` times the shorter adjacent edge. Never more than 0.45 of either edge.
+    - `cut_fraction`: the default cut as a fraction of the shorter adjacent edge, in (0, 0.45].
+
+    **Returns:** the chamfered polygon ``(m, 2)`` (m), counter-clockwise, ``m >= n``, checked
+    by :func:`validate_polygon`.
+    """
+    _check_open("min_angle_deg", min_angle_deg, 0.0, 180.0, "degrees")
+    if cut is not None and not (_is_real(cut) and np.isfinite(cut) and cut > 0):
+        raise ValueError(f"cut must be a finite length > 0 (m) or None; got {cut!r}")
+    if not (_is_real(cut_fraction) and 0.0 < cut_fraction <= _CHAMFER_MAX_SHARE):
+        raise ValueError(f"cut_fraction must be in (0, 0.45]; got {cut_fraction!r}")
+    v = validate_polygon(vertices, name="chamfer: vertices")
+    out = _chamfer_ccw(v, np.deg2rad(min_angle_deg), cut, cut_fraction)
+    return validate_polygon(out, name="chamfer: result")
+
+
+def _is_real(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+
+def _check_open(name, value, low, high, unit):
+    if not (_is_real(value) and low < value < high):
+        raise ValueError(f"{name} must be in ({low:g}, {high:g}) {unit}; got {value!r}")
+
+
+def interior_angles(vertices: np.ndarray) -> np.ndarray:
+    """Interior angle (rad) at each vertex of a CCW polygon ``(n, 2)``; above pi at reflex
+    vertices."""
+    v = np.asarray(vertices, dtype=float)
+    e_in = v - np.roll(v, 1, axis=0)
+    e_out = np.roll(v, -1, axis=0) - v
+    turn = np.arctan2(_cross(e_in, e_out), np.sum(e_in * e_out, axis=1))
+    return np.pi - turn
+
+
+def _chamfer_ccw(v, min_angle, cut, cut_fraction, passes=_CHAMFER_PASSES) -> np.ndarray:
+    """Chamfer passes on a valid CCW polygon ``(n, 2)``; ``min_angle`` in rad. No validation."""
+    for _ in range(passes):
+        sharp = interior_angles(v) < min_angle
+        if not sharp.any():
+            break
+        new = _cut_corners(v, sharp, cut, cut_fraction)
+        if len(new) == len(v):  # every sharp corner was blocked
+            break
+        v = new
+    return v
+
+
+def _cut_corners(v, sharp, cut, cut_fraction) -> np.ndarray:
+    """Replace each flagged vertex of the CCW polygon ``v`` by its two set-back points."""
+    out = []
+    for k in range(len(v)):
+        pts = _corner_cut(v, k, cut, cut_fraction) if sharp[k] else None
+        out.extend([v[k]] if pts is None else pts)
+    return np.asarray(out)
+
+
+def _corner_cut(v, k, cut, cut_fraction):
+    """The two points ``p_k + c u_prev`` and ``p_k + c u_next`` replacing vertex k, with ``c``
+    halved while the cut-off triangle holds another vertex; None if it never clears."""
+    n = len(v)
+    p, prev, nxt = v[k], v[k - 1], v[(k + 1) % n]
+    l_prev, l_next = np.linalg.norm(prev - p), np.linalg.norm(nxt - p)
+    short = min(l_prev, l_next)
+    c = min(cut_fraction * short if cut is None else cut, _CHAMFER_MAX_SHARE * short)
+    others = np.delete(v, [k - 1 if k else n - 1, k, (k + 1) % n], axis=0)
+    for _ in range(_CHAMFER_SHRINKS):
+        a = p + c * (prev - p) / l_prev
+        b = p + c * (nxt - p) / l_next
+        if not _any_in_triangle(others, p, a, b):
+            return [a, b]
+        c *= 0.5
+    return None
+
+
+def _any_in_triangle(points, p, a, b) -> bool:
+    """Whether any of ``points`` ``(m, 2)`` lies in the closed CCW triangle ``(p, a, b)``."""
+    if len(points) == 0:
+        return False
+    tol = -1e-12 * float(np.sum((a - p) ** 2) + np.sum((b - p) ** 2))
+    tri = np.stack([p, b, a])  # a triangle with a before b is clockwise: reverse it
+    inside = np.ones(len(points), bool)
+    for i in range(3):
+        s, t = tri[i], tri[(i + 1) % 3]
+        inside &= _cross(t - s, points - s) >= tol
+    return bool(inside.any())

@@ -1,0 +1,230 @@
+"""Contact bookkeeping: the neighbour list with a skin, friction history keyed by
+(pair, vertex), the compact list of active contacts, and the overflow and depth flags.
+
+Slots. Every candidate pair ``p`` (grain-grain pairs from the cell list first, then every
+grain-boundary pair) has ``2 V`` slots: direction 0 holds the vertices of ``idx[p, 0]`` inside
+``idx[p, 1]``, direction 1 the reverse. Flat slot ``s = (p * 2 + direction) * V + vertex``.
+The stick displacement ``xi`` of a slot is carried from step to step while the slot stays in
+contact behind the same edge; when the neighbour list is rebuilt the rows are matched by the
+pair key ``i * n_grains + j`` (both lists are sorted), and new pairs start at 0.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._broadphase import Pairs, cell_list_pairs
+from ._forces import ContactForces, contact_forces
+from ._narrowphase import pair_hits, to_world
+from ._scene import Scene
+
+__all__ = ["Flags", "ContactState", "init_contacts", "update_contacts", "all_pairs"]
+
+
+class Flags(eqx.Module):
+    """Diagnostics that travel with the state (failures as values inside jit).
+
+    `pairs_needed`, `cell_needed`, `contacts_needed`: the largest sizes seen (compare with the
+    capacities: larger means overflow); `max_ratio`: largest ``Delta / delta`` of any contact;
+    `deep`: the largest number of vertices in one step found inside another body but deeper
+    than its zone (no force); `nonfinite`: a non-finite pose or velocity was produced;
+    `rebuilds`: neighbour-list rebuilds so far.
+    """
+
+    pairs_needed: Int[Array, ""]
+    cell_needed: Int[Array, ""]
+    contacts_needed: Int[Array, ""]
+    max_ratio: Float[Array, ""]
+    deep: Int[Array, ""]
+    nonfinite: Bool[Array, ""]
+    rebuilds: Int[Array, ""]
+
+    @staticmethod
+    def zeros(dtype) -> Flags:
+        z = jnp.zeros((), jnp.int32)
+        return Flags(z, z, z, jnp.zeros((), dtype), z, jnp.zeros((), bool), z)
+
+
+class ContactState(eqx.Module):
+    """What contact detection and friction carry across steps.
+
+    `pairs`: grain-grain neighbour list (cutoff = radii + skin); `q_ref` ``(grains, 3)`` poses
+    at the last rebuild; `xi` ``(slots,)`` stick displacement (m); `edge` ``(slots,)`` the edge a
+    slot was behind (-1: no contact); `flags`: :class:`Flags`.
+    """
+
+    pairs: Pairs
+    q_ref: Float[Array, "grains 3"]
+    xi: Float[Array, " slots"]
+    edge: Int[Array, " slots"]
+    flags: Flags
+
+
+def _n_slots(scene: Scene) -> int:
+    n_pairs = scene.capacity.pairs + scene.n_grains * scene.n_boundaries
+    return n_pairs * 2 * scene.shapes.max_vertices
+
+
+def _build_pairs(scene: Scene, q: Float[Array, "grains 3"]) -> Pairs:
+    cap = scene.capacity
+    return cell_list_pairs(
+        q[:, :2],
+        scene.shapes.radius[: scene.n_grains],
+        jnp.asarray(cap.skin, q.dtype),
+        pair_capacity=cap.pairs,
+        cell_capacity=cap.cell,
+    )
+
+
+def init_contacts(scene: Scene, q: Float[Array, "grains 3"]) -> ContactState:
+    """A fresh contact state for grain poses ``q``: neighbour list built, no history."""
+    pairs = _build_pairs(scene, q)
+    n = _n_slots(scene)
+    flags = _pair_flags(Flags.zeros(q.dtype), pairs)
+    return ContactState(pairs, q, jnp.zeros(n, q.dtype), jnp.full(n, -1, jnp.int32), flags)
+
+
+def _pair_flags(flags: Flags, pairs: Pairs) -> Flags:
+    return eqx.tree_at(
+        lambda f: (f.pairs_needed, f.cell_needed),
+        flags,
+        (
+            jnp.maximum(flags.pairs_needed, pairs.count.astype(jnp.int32)),
+            jnp.maximum(flags.cell_needed, pairs.cell_max.astype(jnp.int32)),
+        ),
+    )
+
+
+def _pair_keys(pairs: Pairs, n_grains: int) -> Int[Array, " P"]:
+    key = pairs.idx[:, 0] * n_grains + pairs.idx[:, 1]
+    return jnp.where(pairs.mask, key, jnp.iinfo(jnp.int32).max)
+
+
+def _remap(scene: Scene, cs: ContactState, new: Pairs) -> tuple[Float[Array, " s"], Int[Array, " s"]]:
+    """Carry slot history from the old pair list to ``new`` (of any capacity) by matching
+    sorted pair keys; grain-boundary slots keep their places."""
+    width = 2 * scene.shapes.max_vertices
+    n_gg = cs.pairs.idx.shape[0] * width
+    old_keys = _pair_keys(cs.pairs, scene.n_grains)
+    new_keys = _pair_keys(new, scene.n_grains)
+    pos = jnp.clip(jnp.searchsorted(old_keys, new_keys), 0, old_keys.shape[0] - 1)
+    found = (old_keys[pos] == new_keys) & new.mask
+    rows = lambda a: a[:n_gg].reshape(-1, width)
+    xi = jnp.where(found[:, None], rows(cs.xi)[pos], 0.0).reshape(-1)
+    edge = jnp.where(found[:, None], rows(cs.edge)[pos], -1).reshape(-1)
+    return jnp.concatenate([xi, cs.xi[n_gg:]]), jnp.concatenate([edge, cs.edge[n_gg:]])
+
+
+def _maybe_rebuild(scene: Scene, q: Float[Array, "grains 3"], cs: ContactState) -> ContactState:
+    """Rebuild the neighbour list once any grain has moved more than ``skin / 2``.
+
+    Bounding circles sit at the centroids, so rotation never invalidates the list."""
+    moved = jnp.max(jnp.sum((q[:, :2] - cs.q_ref[:, :2]) ** 2, axis=1))
+    need = moved > (0.5 * scene.capacity.skin) ** 2
+
+    def rebuild(cs):
+        new = _build_pairs(scene, q)
+        xi, edge = _remap(scene, cs, new)
+        flags = _pair_flags(cs.flags, new)
+        flags = eqx.tree_at(lambda f: f.rebuilds, flags, flags.rebuilds + 1)
+        return ContactState(new, q, xi, edge, flags)
+
+    return jax.lax.cond(need, rebuild, lambda cs: cs, cs)
+
+
+def all_pairs(scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState):
+    """Grain-grain pairs of the neighbour list followed by every grain-boundary pair, with a
+    mask: a grain-boundary pair is kept when the grain's bounding circle (plus skin) meets the
+    boundary's world bounding box. Returns ``idx (P_all, 2)``, ``mask (P_all,)``."""
+    g, nb = scene.n_grains, scene.n_boundaries
+    if nb == 0:
+        return cs.pairs.idx, cs.pairs.mask
+    grains = jnp.repeat(jnp.arange(g), nb)
+    bounds = jnp.tile(jnp.arange(g, g + nb), g)
+    shapes = scene.shapes
+    rho = shapes.rho[g:]
+    rot = jax.vmap(lambda phi: jnp.array([[jnp.cos(phi), -jnp.sin(phi)], [jnp.sin(phi), jnp.cos(phi)]]))
+    pts = jnp.einsum("bij,bvj->bvi", rot(q_all[g:, 2]), rho) + q_all[g:, None, :2]
+    valid = shapes.vmask[g:, :, None]
+    lo = jnp.min(jnp.where(valid, pts, jnp.inf), axis=1)
+    hi = jnp.max(jnp.where(valid, pts, -jnp.inf), axis=1)
+    c = q_all[grains, :2]
+    reach = (shapes.radius[grains] + scene.capacity.skin)[:, None]
+    b = bounds - g
+    near = jnp.all((c + reach >= lo[b]) & (c - reach <= hi[b]), axis=1)
+    idx = jnp.concatenate([cs.pairs.idx, jnp.stack([grains, bounds], 1)])
+    return idx, jnp.concatenate([cs.pairs.mask, near])
+
+
+def update_contacts(
+    scene: Scene,
+    q_all: Float[Array, "bodies 3"],
+    v_all: Float[Array, "bodies 3"],
+    cs: ContactState,
+    h: Float[Array, ""],
+) -> tuple[ContactForces, ContactState]:
+    """Detect contacts at poses ``q_all`` and evaluate their forces.
+
+    Returns the compact :class:`ContactForces` (capacity ``capacity.contacts``) and the
+    updated :class:`ContactState` (new stick history, flags).
+    """
+    g = scene.n_grains
+    cs = _maybe_rebuild(scene, q_all[:g], cs)
+    idx, mask = all_pairs(scene, q_all, cs)
+    hits = pair_hits(to_world(scene.shapes, q_all), idx, mask, scene.config)
+    active = hits.active.reshape(-1)
+    n_slots = active.shape[0]
+    cap = scene.capacity.contacts
+    (slot,) = jnp.nonzero(active, size=cap, fill_value=n_slots)
+    in_list = slot < n_slots
+    s = jnp.minimum(slot, n_slots - 1)
+    nv = scene.shapes.max_vertices
+    pair, direction, vertex = s // (2 * nv), (s // nv) % 2, s % nv
+    body_a = idx[pair, direction]
+    body_b = idx[pair, 1 - direction]
+    edge = hits.edge.reshape(-1)[s]
+    same_edge = cs.edge[s] == edge
+    xi = jnp.where(in_list & same_edge, cs.xi[s], 0.0)
+    cf = contact_forces(
+        scene.shapes, scene.params, scene.config, q_all, v_all,
+        body_a, body_b, vertex, edge, in_list, xi, h,
+    )  # fmt: skip
+    new_xi = jnp.zeros_like(cs.xi).at[slot].set(cf.xi, mode="drop")
+    new_edge = jnp.full_like(cs.edge, -1).at[slot].set(edge, mode="drop")
+    flags = _contact_flags(cs.flags, hits, active)
+    return cf, ContactState(cs.pairs, cs.q_ref, new_xi, new_edge, flags)
+
+
+def _contact_flags(flags: Flags, hits, active) -> Flags:
+    return eqx.tree_at(
+        lambda f: (f.contacts_needed, f.max_ratio, f.deep),
+        flags,
+        (
+            jnp.maximum(flags.contacts_needed, jnp.sum(active).astype(jnp.int32)),
+            jnp.maximum(flags.max_ratio, jnp.max(hits.ratio)),
+            jnp.maximum(flags.deep, jnp.sum(hits.deep).astype(jnp.int32)),
+        ),
+    )
+
+
+def resize_contacts(scene: Scene, cs: ContactState) -> ContactState:
+    """Move a contact state built for other capacities to ``scene.capacity`` (after growing a
+    buffer), keeping the friction history."""
+    new = _build_pairs(scene, cs.q_ref)
+    xi, edge = _remap(scene, cs, new)
+    flags = Flags.zeros(cs.xi.dtype)
+    flags = eqx.tree_at(lambda f: f.rebuilds, _pair_flags(flags, new), cs.flags.rebuilds)
+    return ContactState(new, cs.q_ref, xi, edge, flags)
+
+
+def overflowed(scene: Scene, flags: Flags) -> Bool[Array, ""]:
+    """Whether any fixed-capacity buffer was too small."""
+    cap = scene.capacity
+    return (
+        (flags.pairs_needed > cap.pairs)
+        | (flags.cell_needed > cap.cell)
+        | (flags.contacts_needed > cap.contacts)
+    )

@@ -1,0 +1,175 @@
+r"""Contact kinematics and force laws: linear viscoelastic normal force, Coulomb friction.
+
+Convention (numerics.md §2.1): the vertex ``x`` of body A lies behind edge ``k`` of body B;
+``n`` is B's outward edge normal, ``t = e_k`` its edge direction and
+``v_rel = v_A(P) - v_B(P)`` at the contact point ``P = x + (Delta/2) n`` (applied to both
+bodies, so force pairs are collinear and angular momentum is conserved).
+
+Normal force on A, along ``n``:
+
+.. math::  \lambda = \max(0,\ c\Delta + \mu\dot\Delta),\quad c = m^* k_c^2,\quad
+           \mu = 2\beta\sqrt{c\,m^*},\quad m^* = (1/m_A + 1/m_B)^{-1}
+
+with ``dDelta/dt`` the exact time derivative of ``Delta(q)`` (``jax.jvp``). Friction along
+``t``: elastic stick ``F* = -(k_t xi* + d_t v_t)`` with ``k_t = kappa_t c``,
+``d_t = 2 beta sqrt(k_t m*)``, ``xi* = xi + v_t h``, capped at ``f lambda`` (Cundall-Strack);
+or the history-free ``-f lambda v_t / sqrt(v_t^2 + v_eps^2)``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._config import Params, PhysicsConfig
+from ._geometry import Shapes, rotation
+
+__all__ = ["ContactForces", "contact_kinematics", "normal_force", "friction_force", "contact_forces"]
+
+
+def _perp(a):
+    return jnp.stack([-a[..., 1], a[..., 0]], -1)
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _depth(qa, qb, rho_a, rho_b, e_b):
+    """Depth ``Delta = nu . (x - p)`` of A's vertex behind B's edge line, and the geometry."""
+    x = qa[:2] + rotation(qa[2]) @ rho_a
+    p = qb[:2] + rotation(qb[2]) @ rho_b
+    e = rotation(qb[2]) @ e_b
+    nu = _perp(e)
+    return jnp.dot(nu, x - p), (x, e)
+
+
+def contact_kinematics(qa, qb, va, vb, rho_a, rho_b, e_b):
+    """One contact: ``(Delta, dDelta/dt, point (2,), n (2,), t (2,), v_t)``.
+
+    ``qa, qb, va, vb`` are ``(3,)`` poses and velocities of the vertex owner A and the edge owner
+    B; ``rho_a`` the vertex, ``rho_b`` the edge start and ``e_b`` the edge direction in their
+    body frames.
+    """
+    fun = lambda qa_, qb_: _depth(qa_, qb_, rho_a, rho_b, e_b)
+    (delta, (x, e)), (ddelta, _) = jax.jvp(fun, (qa, qb), (va, vb))
+    n = -_perp(e)
+    point = x + 0.5 * delta * n
+    vel = lambda q, v: v[:2] + v[2] * _perp(point - q[:2])
+    v_rel = vel(qa, va) - vel(qb, vb)
+    return delta, ddelta, point, n, e, jnp.dot(e, v_rel)
+
+
+def normal_force(delta, ddelta, m_star, params: Params, config: PhysicsConfig):
+    """Normal force magnitude ``lambda`` (N per m thickness) for depth ``delta`` (m)."""
+    c = m_star * params.k_c**2
+    lam = c * delta
+    if config.damping:
+        mu = 2.0 * params.beta * jnp.sqrt(c * m_star)
+        damp = mu * ddelta
+        if config.onset_ramp:
+            damp = damp * jnp.minimum(1.0, delta / params.ramp)
+        lam = lam + damp
+    if config.clip_tension:
+        lam = jnp.maximum(lam, 0.0)
+    return lam
+
+
+def friction_force(lam, v_t, xi, m_star, h, params: Params, config: PhysicsConfig):
+    """Tangential force along ``t`` and the new stick displacement ``xi`` (m).
+
+    ``stick_slip``: trial ``F* = -(k_t (xi + v_t h) + d_t v_t)``; stick if ``|F*| <= f lambda``,
+    else slide at ``f lambda`` in the trial direction and reset ``xi = -F_t / k_t``.
+    ``regularized``: ``-f lambda v_t / sqrt(v_t^2 + v_eps^2)``, ``xi`` unchanged.
+    """
+    cap = params.friction * jnp.maximum(lam, 0.0)
+    if config.friction == "regularized":
+        return -cap * v_t / jnp.sqrt(v_t**2 + params.v_eps**2), xi
+    k_t = params.kappa_t * m_star * params.k_c**2
+    xi_trial = xi + v_t * h
+    trial = -k_t * xi_trial
+    if config.damping:
+        trial = trial - 2.0 * params.beta * jnp.sqrt(k_t * m_star) * v_t
+    stick = jnp.abs(trial) <= cap
+    f_t = jnp.where(stick, trial, cap * jnp.sign(trial))
+    return f_t, jnp.where(stick, xi_trial, -f_t / k_t)
+
+
+class ContactForces(eqx.Module):
+    """Forces of a compact contact list, capacity ``C`` (force and point per contact).
+
+    `body_a`, `body_b` ``(C,)``: vertex owner and edge owner; `mask` ``(C,)``; `point` ``(C, 2)``
+    (m); `normal` ``(C, 2)`` outward normal of B's edge; `depth` ``(C,)`` (m); `normal_force`
+    ``(C,)`` and `tangential_force` ``(C,)`` (N per m); `force` ``(C, 2)`` total force on A
+    (B gets ``-force``); `xi` ``(C,)`` new stick displacement (m); `stick` ``(C,)``.
+    """
+
+    body_a: Int[Array, " C"]
+    body_b: Int[Array, " C"]
+    mask: Bool[Array, " C"]
+    point: Float[Array, "C 2"]
+    normal: Float[Array, "C 2"]
+    depth: Float[Array, " C"]
+    normal_force: Float[Array, " C"]
+    tangential_force: Float[Array, " C"]
+    force: Float[Array, "C 2"]
+    xi: Float[Array, " C"]
+    stick: Bool[Array, " C"]
+
+
+def contact_forces(
+    shapes: Shapes,
+    params: Params,
+    config: PhysicsConfig,
+    q: Float[Array, "bodies 3"],
+    v: Float[Array, "bodies 3"],
+    body_a: Int[Array, " C"],
+    body_b: Int[Array, " C"],
+    vertex: Int[Array, " C"],
+    edge: Int[Array, " C"],
+    mask: Bool[Array, " C"],
+    xi: Float[Array, " C"],
+    h: Float[Array, ""],
+) -> ContactForces:
+    """Evaluate every contact of a compact list (vmapped) for body poses ``q`` and
+    velocities ``v`` ``(bodies, 3)``; ``h`` is the step (s) used by the stick law."""
+    kin = jax.vmap(contact_kinematics)(
+        q[body_a],
+        q[body_b],
+        v[body_a],
+        v[body_b],
+        shapes.rho[body_a, vertex],
+        shapes.rho[body_b, edge],
+        shapes.e[body_b, edge],
+    )
+    delta, ddelta, point, n, t, v_t = kin
+    m_star = 1.0 / (shapes.inv_mass[body_a] + shapes.inv_mass[body_b])
+    lam = jnp.where(mask, normal_force(delta, ddelta, m_star, params, config), 0.0)
+    force = lam[:, None] * n
+    f_t = jnp.zeros_like(lam)
+    stick = jnp.zeros_like(mask)
+    new_xi = jnp.zeros_like(xi)
+    if config.friction != "none":
+        f_t, new_xi = friction_force(lam, v_t, xi, m_star, h, params, config)
+        f_t = jnp.where(mask, f_t, 0.0)
+        new_xi = jnp.where(mask, new_xi, 0.0)
+        stick = mask & (jnp.abs(f_t) < params.friction * lam)
+        force = force + f_t[:, None] * t
+    return ContactForces(
+        body_a, body_b, mask, point, n, jnp.where(mask, delta, 0.0), lam, f_t, force, new_xi, stick
+    )
+
+
+def body_loads(
+    n_bodies: int, q: Float[Array, "bodies 3"], cf: ContactForces
+) -> Float[Array, "bodies 3"]:
+    """Sum contact forces and torques about each centroid: ``(Fx, Fy, Mz)`` per body."""
+    fa = cf.force
+    arm_a = cf.point - q[cf.body_a, :2]
+    arm_b = cf.point - q[cf.body_b, :2]
+    load_a = jnp.concatenate([fa, _cross(arm_a, fa)[:, None]], 1)
+    load_b = jnp.concatenate([-fa, -_cross(arm_b, fa)[:, None]], 1)
+    out = jnp.zeros((n_bodies, 3), fa.dtype)
+    return out.at[cf.body_a].add(load_a).at[cf.body_b].add(load_b)

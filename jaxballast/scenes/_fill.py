@@ -1,0 +1,114 @@
+"""The fill stage: generate grains, place them without overlap above a box, drop them under
+gravity until they settle (kinetic energy below a threshold) or a time limit."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .._boundaries import box_polygons
+from .._config import Capacity, Params, PhysicsConfig
+from .._grading import Grading, generate_polygons
+from .._scene import Scene, default_capacity, make_scene
+from .._simulate import Run, Settle, initial_state, simulate, stable_step
+
+__all__ = ["FillSpec", "place_above", "fill_scene", "fill"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FillSpec:
+    """A box-filling scene.
+
+    **Fields:** `n_grains`; `grading` (:class:`Grading`); `width` inner box width (m, default:
+    about 12 mean grain sizes per row... sized from ``n_grains`` when None); `wall_height` (m,
+    default: twice the expected bed height); `density` (kg/m^2 per m); `seed`; `gap` spacing
+    between placed grains as a fraction of the largest grain size.
+    """
+
+    n_grains: int = 300
+    grading: Grading = dataclasses.field(default_factory=Grading)
+    width: float | None = None
+    wall_height: float | None = None
+    density: float = 2600.0
+    seed: int = 0
+    gap: float = 0.05
+
+    def __post_init__(self):
+        if not (isinstance(self.n_grains, int) and self.n_grains >= 1):
+            raise ValueError(f"FillSpec.n_grains must be an integer >= 1; got {self.n_grains!r}")
+        for name in ("width", "wall_height"):
+            val = getattr(self, name)
+            if val is not None and not (math.isfinite(val) and val > 0):
+                raise ValueError(f"FillSpec.{name} must be a length > 0 (m) or None; got {val!r}")
+        if not (math.isfinite(self.density) and self.density > 0):
+            raise ValueError(f"FillSpec.density must be > 0 (kg/m^2); got {self.density!r}")
+        if not (0 <= self.gap < 10):
+            raise ValueError(f"FillSpec.gap must be in [0, 10); got {self.gap!r}")
+
+
+def place_above(polygons, x0: float, width: float, y0: float, gap: float, seed: int):
+    """Translate body-frame polygons onto a grid of rows above height ``y0`` within
+    ``[x0, x0 + width]``, with a random rotation each; no two overlap (each sits in its own
+    square cell of side ``2 R_max (1 + gap)``). Returns world-coordinate polygons."""
+    rng = np.random.default_rng(seed + 7919)
+    r_max = max(float(np.linalg.norm(p, axis=1).max()) for p in polygons)
+    cell = 2.0 * r_max * (1.0 + gap)
+    per_row = max(1, int(width // cell))
+    if width < 2 * r_max:
+        raise ValueError(f"box width {width:g} m is smaller than the largest grain ({2 * r_max:g} m)")
+    x_pad = 0.5 * (width - per_row * cell)
+    out = []
+    for k, p in enumerate(polygons):
+        row, col = divmod(k, per_row)
+        cx = x0 + x_pad + (col + 0.5) * cell
+        cy = y0 + (row + 0.5) * cell
+        a = rng.uniform(0, 2 * np.pi)
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        out.append(p @ rot.T + np.array([cx, cy]))
+    return out
+
+
+def fill_scene(
+    spec: FillSpec = FillSpec(),
+    params: Params | None = None,
+    config: PhysicsConfig | None = None,
+    capacity: Capacity | None = None,
+):
+    """Build the fill scene and its initial state (grains at rest above the box).
+
+    Returns ``(scene, state, box)`` with ``box = (x0, y0, x1, y1)`` the inner box (m)."""
+    polys = generate_polygons(spec.n_grains, spec.grading, seed=spec.seed)
+    sizes = np.array([2 * np.linalg.norm(p, axis=1).max() for p in polys])
+    d_mean = float(sizes.mean())
+    width = spec.width or max(3.0 * sizes.max(), d_mean * math.sqrt(spec.n_grains) * 1.2)
+    bed = spec.n_grains * d_mean**2 * 0.6 / width
+    wall = spec.wall_height or max(2.0 * bed, 2 * sizes.max())
+    placed = place_above(polys, 0.0, width, 0.2 * d_mean, spec.gap, spec.seed)
+    boundaries = box_polygons(width, wall, thickness=max(0.5 * sizes.max(), 0.05 * width))
+    capacity = capacity or default_capacity(spec.n_grains, skin=0.1 * d_mean)
+    scene, q0 = make_scene(
+        placed, boundaries, density=spec.density, params=params, config=config,
+        capacity=capacity,
+    )  # fmt: skip
+    return scene, initial_state(scene, q0), (0.0, 0.0, width, wall)
+
+
+def fill(
+    scene: Scene,
+    state,
+    t_max: float = 3.0,
+    dt: float | None = None,
+    settle_speed: float = 0.01,
+    n_saves: int = 50,
+    progress: bool = False,
+) -> Run:
+    """Drop the grains under gravity until they settle or ``t_max`` (s).
+
+    Settled means a kinetic energy below that of every grain moving at ``settle_speed``
+    (m/s). ``dt`` defaults to :func:`stable_step` for the scene."""
+    dt = float(stable_step(scene.params, scene.shapes, scene.n_grains)) if dt is None else dt
+    mass = float(np.asarray(scene.shapes.mass[: scene.n_grains]).sum())
+    settle = Settle(kinetic_energy=0.5 * mass * settle_speed**2, min_time=0.1)
+    return simulate(scene, state, t_max, dt, n_saves=n_saves, settle=settle, progress=progress)

@@ -1,0 +1,98 @@
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
+
+from jaxballast import _metrics as M  # noqa: E402
+from jaxballast import viz  # noqa: E402
+from jaxballast._geometry import pack_shapes  # noqa: E402
+
+
+def square(x, y, s=1.0):
+    return np.array([[x, y], [x + s, y], [x + s, y + s], [x, y + s]])
+
+
+@pytest.fixture(scope="module")
+def bed():
+    """Three grains (one non-convex) on a boundary base."""
+    ell = np.array([[2.5, 0.0], [3.5, 0.0], [3.5, 0.4], [2.9, 0.4], [2.9, 1.0], [2.5, 1.0]])
+    base = np.array([[-0.5, -0.5], [4.0, -0.5], [4.0, 0.0], [-0.5, 0.0]])
+    polys = [square(0.0, 0.0), square(1.1, 0.0), ell, base]
+    shapes, c = pack_shapes(polys, 2600.0, kinematic=[False, False, False, True])
+    q = jnp.asarray(np.concatenate([c, np.zeros((4, 1))], 1))
+    return shapes, q
+
+
+def _png_ok(path):
+    assert path.exists() and path.stat().st_size > 0
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_grains_with_values_has_colorbar(bed, tmp_path):
+    shapes, q = bed
+    speed = np.array([0.1, 0.2, 0.3, 0.0])
+    ax = viz.plot_grains(shapes, q, values=speed, label="speed (m/s)")
+    fig = ax.figure
+    assert len(fig.axes) == 2 and fig.axes[1].get_ylabel() == "speed (m/s)"
+    polys = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    assert len(polys) == 2  # grains and boundaries
+    np.testing.assert_allclose(polys[0].get_array(), [0.1, 0.2, 0.3])
+    _png_ok(viz.save(fig, tmp_path / "grains.png"))
+
+
+def test_plot_grains_plain_into_given_axes(bed, tmp_path):
+    shapes, q = bed
+    fig = matplotlib.figure.Figure()
+    ax0 = fig.add_subplot()
+    ax = viz.plot_grains(shapes, q, ax=ax0, show_boundaries=False)
+    assert ax is ax0 and len(fig.axes) == 1 and len(ax.collections) == 1
+    assert ax.get_aspect() == 1.0
+    _png_ok(viz.save(ax, tmp_path / "plain.png"))
+    with pytest.raises(ValueError, match="one entry per body"):
+        viz.plot_grains(shapes, q, values=np.ones(2))
+
+
+def test_plot_force_chains(bed, tmp_path):
+    shapes, q = bed
+    body_a, body_b = jnp.array([0, 1, 2, 0]), jnp.array([1, 2, 3, 1])
+    force = jnp.array([[1.0, 0.0], [2.0, 0.0], [0.0, 4.0], [0.0, 0.0]])
+    chains = M.force_chain_segments(q, body_a, body_b, force, jnp.array([True, True, True, False]))
+    ax = viz.plot_grains(
+        shapes, q, values=M.contact_force_per_grain(4, body_a, body_b, force, jnp.ones(4, bool))
+    )
+    ax = viz.plot_force_chains(chains, ax=ax, max_width=5.0)
+    lines = [c for c in ax.collections if isinstance(c, LineCollection)]
+    assert len(lines) == 1 and len(lines[0].get_segments()) == 3
+    np.testing.assert_allclose(lines[0].get_linewidths(), [1.25, 2.5, 5.0])
+    _png_ok(viz.save(ax.figure, tmp_path / "chains.png"))
+    _png_ok(viz.save(viz.plot_force_chains(chains).figure, tmp_path / "alone.png"))
+
+
+def test_plot_series(bed, tmp_path):
+    t = np.linspace(0.0, 1.0, 20)
+    series = {"porosity": 0.4 - 0.05 * t, "kinetic_energy": np.exp(-t), "cog_height": 1 - 0.1 * t}
+    fig = viz.plot_series(t, series)
+    assert [a.get_ylabel() for a in fig.axes] == list(series)
+    _png_ok(viz.save(fig, tmp_path / "series.png"))
+    with pytest.raises(ValueError, match="axes"):
+        viz.plot_series(t, series, ax=fig.axes[:2])
+
+
+def test_save_refuses_to_overwrite(bed, tmp_path):
+    shapes, q = bed
+    fig = viz.plot_grains(shapes, q).figure
+    path = viz.save(fig, tmp_path / "sub" / "a.png")
+    size = path.stat().st_size
+    with pytest.raises(FileExistsError):
+        viz.save(fig, path)
+    assert path.stat().st_size == size
+    viz.save(fig, path, overwrite=True)
+    _png_ok(path)
