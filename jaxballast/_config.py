@@ -36,7 +36,9 @@ class PhysicsConfig:
     - `narrow_phase`: ``"zone"`` (the sensitivity-zone method, convex and non-convex grains) or
       ``"convex"`` (inside iff every edge depth >= 0, depth = the smallest, no zone cap).
     - `entry_test`: the paper's extra test that the vertex's outer bisector crosses the edge it
-      is found behind (drops false hits in non-convex grains, numerics.md §3.1).
+      is found behind (drops false hits in non-convex grains, numerics.md §3.1). Off by
+      default: it also drops real corner contacts (a vertex that slides in sideways), and in
+      a fill those vertices sink deeper than their zone.
     - `onset_ramp`: scale the dashpot by ``min(1, Delta/Delta_r)`` to smooth contact onset.
     """
 
@@ -46,7 +48,7 @@ class PhysicsConfig:
     friction: FrictionLaw = "stick_slip"
     moving_boundaries: bool = False
     narrow_phase: NarrowPhase = "zone"
-    entry_test: bool = True
+    entry_test: bool = False
     onset_ramp: bool = False
 
     def __post_init__(self):

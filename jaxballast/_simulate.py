@@ -18,12 +18,16 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._config import Params
-from ._contacts import ContactState, Flags, init_contacts, resize_contacts
-from ._dynamics import Kin, Status, accelerations, kinetic_energy, loads
+from ._contacts import ContactState, Flags, init_contacts, resize_contacts, update_contacts
+from ._dynamics import Kin, Status, accelerations, all_bodies, kinetic_energy, loads
+from ._forces import ContactForces
 from ._scene import Scene
 from .integrators import SemiImplicitEuler
 
-__all__ = ["State", "Settle", "Solution", "Run", "initial_state", "solve", "simulate", "stable_step"]
+__all__ = [
+    "State", "Settle", "Solution", "Run", "initial_state", "solve", "simulate", "stable_step",
+    "contacts_of", "boundary_reactions", "SimulationError",
+]
 
 
 class State(eqx.Module):
@@ -279,3 +283,21 @@ def stable_step(
     beta = params.beta
     omega = packing * params.k_c * jnp.sqrt(1.0 + params.kappa_t)
     return safety * 2.0 * (jnp.sqrt(1.0 + beta**2) - beta) / omega
+
+
+@eqx.filter_jit
+def contacts_of(scene: Scene, state: State) -> ContactForces:
+    """The contact forces acting in ``state`` (compact list; the history is not advanced):
+    body indices, points, normals, depths, normal and tangential forces, force vectors."""
+    q_all, v_all = all_bodies(scene, state.t, state.q, state.v)
+    cf, _ = update_contacts(scene, q_all, v_all, state.contacts, jnp.zeros((), state.q.dtype))
+    return cf
+
+
+@eqx.filter_jit
+def boundary_reactions(scene: Scene, state: State) -> Float[Array, "B 3"]:
+    """Loads ``(Fx, Fy, Mz)`` the grains exert on each boundary body in ``state`` (N per m)."""
+    _, _, _, reactions = loads(
+        scene, state.t, state.q, state.v, state.contacts, jnp.zeros((), state.q.dtype)
+    )
+    return reactions

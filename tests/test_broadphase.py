@@ -138,7 +138,7 @@ def test_pair_exactly_at_cell_distance():
     r, cut = 0.25, 0.125  # binary-exact: the distance test is exactly at equality
     h = 2 * r + cut
     c = np.array([[k * h, -3 * h] for k in range(-3, 4)])
-    pairs = cell_list_pairs(c, np.full(7, r), cut, pair_capacity=16, cell_capacity=4)
+    pairs = cell_list_pairs(c, np.full(7, r), cut, **CAPS)
     np.testing.assert_array_equal(_valid(pairs), [[k, k + 1] for k in range(6)])
 
 
@@ -154,7 +154,7 @@ def test_hash_is_linear():
             np.testing.assert_array_equal(shifted, expect)
 
 
-def test_stencil_drops_colliding_buckets():
+def test_stencil_drops_colliding_buckets(monkeypatch):
     """With few buckets forward cells share a bucket; each bucket (so each pair) is seen once."""
     assert len(_stencil(1 << 16)) == 5
     for buckets in (2, 4, 8):
@@ -162,14 +162,17 @@ def test_stencil_drops_colliding_buckets():
         distinct = {(73856093 * dx + 19349663 * dy) % buckets for dx, dy in _FORWARD}
         assert sorted(shifts) == sorted(distinct)
     assert len(_stencil(2)) == 2 and len(_stencil(4)) < 5
-    # N = 2, 3, 4 -> 4, 8, 8 buckets; grains in neighbouring cells, many pairs
-    for n in (2, 3, 4):
-        c = np.array([[0.0, 0.0], [0.03, 0.01], [-0.02, 0.04], [0.05, -0.04]])[:n]
-        pairs = cell_list_pairs(c, np.full(n, 0.025), CUTOFF, pair_capacity=8, cell_capacity=4)
-        _check_layout(pairs)
-        np.testing.assert_array_equal(
-            _valid(pairs), brute_force_pairs(c, np.full(n, 0.025), CUTOFF)
-        )
+    c = np.array([[0.0, 0.0], [0.03, 0.04]])  # N = 2: 4 buckets, neighbouring cells
+    pairs = cell_list_pairs(c, np.full(2, 0.025), CUTOFF, pair_capacity=4, cell_capacity=2)
+    np.testing.assert_array_equal(_valid(pairs), [[0, 1]])
+    # 2 buckets for 60 grains: every cell collides with many others
+    monkeypatch.setattr(_broadphase, "n_buckets", lambda n: 2)
+    fn = functools.partial(cell_list_pairs.__wrapped__, pair_capacity=512, cell_capacity=60)
+    c, r = _scene("clustered", 60)
+    pairs = jax.jit(fn)(c, r, CUTOFF)
+    assert int(pairs.cell_max) > 20 and not bool(pairs.overflow)
+    _check_layout(pairs)
+    np.testing.assert_array_equal(_valid(pairs), brute_force_pairs(c, r, CUTOFF))
 
 
 def test_two_key_sort_fallback(monkeypatch):

@@ -1,0 +1,406 @@
+"""Saving and loading: a scene with its state in one ``.npz`` file, metric series as JSON/CSV.
+
+**State files.** :func:`save` writes every array leaf of the ``(scene, state)`` pytree to an
+``.npz`` archive (``a0000``, ``a0001``, ...) together with a JSON header (``__header__``)
+holding the format name and version, the float dtype, ``n_grains``, the
+:class:`~jaxballast.PhysicsConfig` and :class:`~jaxballast.Capacity` fields, and a description
+of the tree (class of every node, static fields, which array goes where). :func:`load`
+rebuilds the same pytree: every leaf is bit-equal and the static configuration is the same,
+so a loaded run continues exactly like the original. Only classes of this package are
+rebuilt; nothing is unpickled.
+
+**Series files.** :func:`save_series` writes a run's metric series (name -> ``(T,)`` array,
+e.g. ``t`` and :func:`~jaxballast._metrics.series`) to ``.json`` (dtypes kept) or ``.csv``
+(read back as float64); values round-trip exactly, ``inf`` and ``nan`` included.
+
+**Safety.** Every writer refuses to replace an existing file unless ``overwrite=True``
+(``FileExistsError`` naming the path) and writes atomically: the data goes to a temporary file
+next to the target, which is renamed into place only once it is complete, so a failure never
+leaves a partial file nor destroys what was there.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import importlib
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._config import Capacity, PhysicsConfig
+from ._scene import Scene
+from ._simulate import State
+
+__all__ = ["save", "load", "save_series", "load_series", "atomic_write", "FORMAT", "VERSION"]
+
+FORMAT = "jaxballast-state"
+SERIES_FORMAT = "jaxballast-series"
+VERSION = 1
+_HEADER = "__header__"
+_SERIES_PREFIX = "series/"
+
+
+# --------------------------------------------------------------------------------------------
+# Atomic writes
+
+
+def atomic_write(path, write: Callable[[io.BufferedWriter], None], overwrite: bool = False) -> Path:
+    """Write a file atomically: ``write(f)`` fills a temporary file in the target's folder,
+    which then replaces `path` in one rename. Missing parent folders are created.
+
+    Raises ``FileExistsError`` (naming `path`) if it exists and `overwrite` is False; then
+    nothing is written. If ``write`` raises, the temporary file is removed and `path` is left
+    as it was. **Returns:** the path written.
+    """
+    path = Path(path)
+    _refuse_existing(path, overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give a normal file's mode
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        _publish(Path(tmp), path, overwrite)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _refuse_existing(path: Path, overwrite: bool):
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+
+
+def _publish(tmp: Path, path: Path, overwrite: bool):
+    """Move the finished temporary file into place; without `overwrite`, never clobber a file
+    that appeared meanwhile (a hard link fails if the target exists)."""
+    if overwrite:
+        os.replace(tmp, path)
+        return
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it") from None
+    except OSError:  # file system without hard links
+        _refuse_existing(path, overwrite)
+        os.replace(tmp, path)
+        return
+    tmp.unlink()
+
+
+# --------------------------------------------------------------------------------------------
+# Pytree <-> (JSON description, arrays)
+
+
+def _class_name(obj) -> str:
+    cls = type(obj)
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def _encode(node, arrays: list[np.ndarray]):
+    """JSON description of `node`; array leaves are appended to `arrays` and referenced."""
+    if isinstance(node, (jax.Array, np.ndarray)):
+        arrays.append(np.asarray(node))
+        return {"array": len(arrays) - 1, "jax": isinstance(node, jax.Array)}
+    if node is None or isinstance(node, (bool, int, float, str)):
+        return {"value": _encode_scalar(node)}
+    if dataclasses.is_dataclass(node):
+        fields = {f.name: _encode(getattr(node, f.name), arrays) for f in dataclasses.fields(node)}
+        return {"class": _class_name(node), "fields": fields}
+    if isinstance(node, tuple) and hasattr(node, "_fields"):  # NamedTuple
+        fields = {k: _encode(getattr(node, k), arrays) for k in node._fields}
+        return {"class": _class_name(node), "fields": fields}
+    if isinstance(node, (tuple, list)):
+        return {"sequence": [_encode(x, arrays) for x in node], "tuple": isinstance(node, tuple)}
+    raise TypeError(f"save: cannot store a {type(node).__name__} in a state file")
+
+
+def _encode_scalar(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return {"float": repr(x)}
+    return x
+
+
+def _decode_scalar(x):
+    return float(x["float"]) if isinstance(x, dict) else x
+
+
+def _resolve(name: str) -> type:
+    module, _, qualname = name.partition(":")
+    if not (module == "jaxballast" or module.startswith("jaxballast.")):
+        raise ValueError(f"state file names class {name!r}, which is not part of jaxballast")
+    obj = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _decode(spec, arrays):
+    if "array" in spec:
+        a = arrays[spec["array"]]
+        return jnp.asarray(a) if spec["jax"] else a
+    if "value" in spec:
+        return _decode_scalar(spec["value"])
+    if "sequence" in spec:
+        items = [_decode(s, arrays) for s in spec["sequence"]]
+        return tuple(items) if spec["tuple"] else items
+    cls = _resolve(spec["class"])
+    fields = {k: _decode(s, arrays) for k, s in spec["fields"].items()}
+    return _build(cls, fields)
+
+
+def _build(cls: type, fields: dict):
+    """An instance of `cls` with exactly these field values. Modules are rebuilt the way
+    :mod:`equinox` unflattens them (no ``__init__``, which may convert values); plain
+    dataclasses and named tuples through their constructors (which validate)."""
+    if issubclass(cls, eqx.Module):
+        obj = object.__new__(cls)
+        for k, v in fields.items():
+            object.__setattr__(obj, k, v)
+        return obj
+    if dataclasses.is_dataclass(cls):
+        return cls(**fields)
+    return cls(**fields)  # NamedTuple
+
+
+# --------------------------------------------------------------------------------------------
+# Scene + state files
+
+
+def _header(scene: Scene, state: State, tree, series_names) -> dict:
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "jaxballast_version": _package_version(),
+        "dtype": str(np.asarray(state.q).dtype),
+        "n_grains": scene.n_grains,
+        "config": dataclasses.asdict(scene.config),
+        "capacity": dataclasses.asdict(scene.capacity),
+        "series": list(series_names),
+        "tree": tree,
+    }
+
+
+def _package_version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def save(
+    path,
+    scene: Scene,
+    state: State,
+    series: Mapping[str, np.ndarray] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a scene and its state (and optionally a run's metric series) to one ``.npz`` file.
+
+    **Arguments:**
+
+    - `path`: target file (written exactly there; ``.npz`` is the customary suffix).
+    - `scene`: the :class:`~jaxballast.Scene` (arrays and static config).
+    - `state`: the :class:`~jaxballast.State` (time, poses, velocities, contact history).
+    - `series`: optional name -> ``(T,)`` arrays, read back with :func:`load_series`.
+    - `overwrite`: replace an existing file (otherwise ``FileExistsError``).
+
+    The write is atomic. **Returns:** the path written.
+    """
+    if not isinstance(scene, Scene) or not isinstance(state, State):
+        raise TypeError(
+            f"save: expected a Scene and a State; got {type(scene).__name__}, "
+            f"{type(state).__name__}"
+        )
+    arrays: list[np.ndarray] = []
+    tree = _encode((scene, state), arrays)
+    series = {} if series is None else _check_series(series)
+    entries = {f"a{i:04d}": a for i, a in enumerate(arrays)}
+    entries.update({_SERIES_PREFIX + k: v for k, v in series.items()})
+    entries[_HEADER] = np.asarray(json.dumps(_header(scene, state, tree, series)))
+    return atomic_write(path, lambda f: np.savez(f, **entries), overwrite)
+
+
+def _read_npz(path) -> tuple[dict, np.lib.npyio.NpzFile]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no state file at {path}")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as err:  # noqa: BLE001 - any reader failure means "not our format"
+        raise ValueError(f"{path} is not a jaxballast state file (not an .npz archive)") from err
+    if not isinstance(data, np.lib.npyio.NpzFile) or _HEADER not in data.files:
+        raise ValueError(f"{path} is not a jaxballast state file (no {_HEADER} entry)")
+    header = json.loads(str(data[_HEADER]))
+    if header.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a jaxballast state file (format {header.get('format')!r})")
+    if header.get("version") != VERSION:
+        raise ValueError(
+            f"{path} has state-file version {header.get('version')!r}; this jaxballast reads "
+            f"version {VERSION}"
+        )
+    return header, data
+
+
+def _check_dtype(path, header):
+    if header["dtype"] == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError(
+            f"{path} holds a float64 state but JAX runs in float32; enable float64 first with "
+            "jax.config.update('jax_enable_x64', True)"
+        )
+
+
+def load(path) -> tuple[Scene, State]:
+    """Read a file written by :func:`save`. **Returns:** ``(scene, state)``, every array leaf
+    bit-equal to what was saved and the same static config.
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for a file that is not a
+    state file, has another format version, or holds float64 data while JAX runs in float32.
+    """
+    header, data = _read_npz(path)
+    _check_dtype(path, header)
+    with data:
+        arrays = [data[f"a{i:04d}"] for i in range(_count_arrays(data))]
+    scene, state = _decode(header["tree"], arrays)
+    _check_static(path, header, scene)
+    return scene, state
+
+
+def _count_arrays(data) -> int:
+    return sum(1 for k in data.files if k.startswith("a") and k[1:].isdigit())
+
+
+def _check_static(path, header, scene: Scene):
+    same = (
+        header["n_grains"] == scene.n_grains
+        and PhysicsConfig(**header["config"]) == scene.config
+        and Capacity(**header["capacity"]) == scene.capacity
+    )
+    if not same:
+        raise ValueError(f"{path}: the header and the stored scene disagree (corrupt file?)")
+
+
+# --------------------------------------------------------------------------------------------
+# Metric series
+
+
+def _check_series(series: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    out = {str(k): np.asarray(v) for k, v in series.items()}
+    lengths = {k: v.shape for k, v in out.items()}
+    if any(v.ndim != 1 for v in out.values()):
+        raise ValueError(f"series must be 1-D arrays; got shapes {lengths}")
+    if len({v.shape[0] for v in out.values()}) > 1:
+        raise ValueError(f"series must all have the same length; got shapes {lengths}")
+    for k in out:
+        if not k or "," in k or "\n" in k:
+            raise ValueError(f"series name {k!r} must be non-empty, without commas or newlines")
+    return out
+
+
+def _json_value(x):
+    x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return repr(x)  # 'inf', '-inf', 'nan'; float() reads them back
+    return x
+
+
+def _series_json(series: dict[str, np.ndarray]) -> bytes:
+    doc = {
+        "format": SERIES_FORMAT,
+        "version": VERSION,
+        "dtypes": {k: str(v.dtype) for k, v in series.items()},
+        "columns": {k: [_json_value(x) for x in v] for k, v in series.items()},
+    }
+    return json.dumps(doc, indent=1).encode()
+
+
+def _series_csv(series: dict[str, np.ndarray]) -> bytes:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(series)
+    for row in zip(*series.values(), strict=True):
+        writer.writerow(repr(x.item()) for x in row)
+    return buf.getvalue().encode()
+
+
+def save_series(path, series: Mapping[str, np.ndarray], overwrite: bool = False) -> Path:
+    """Write metric series (name -> ``(T,)`` array, all the same length) to ``.json`` or
+    ``.csv`` (chosen by the suffix), atomically; refuses to replace a file unless `overwrite`.
+
+    JSON keeps each column's dtype; CSV has one header row of names and is read back as
+    float64. Values are written with ``repr`` so they read back exactly. **Returns:** the path.
+    """
+    path = Path(path)
+    encoders = {".json": _series_json, ".csv": _series_csv}
+    if path.suffix.lower() not in encoders:
+        raise ValueError(f"save_series: {path} must end in .json or .csv")
+    content = encoders[path.suffix.lower()](_check_series(series))
+    return atomic_write(path, lambda f: f.write(content), overwrite)
+
+
+def load_series(path) -> dict[str, np.ndarray]:
+    """Read metric series written by :func:`save_series` (``.json``, ``.csv``) or stored in a
+    state file by :func:`save` (``.npz``). **Returns:** name -> ``(T,)`` numpy array."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no series file at {path}")
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        header, data = _read_npz(path)
+        with data:
+            return {k: data[_SERIES_PREFIX + k] for k in header["series"]}
+    if suffix == ".json":
+        return _read_series_json(path)
+    if suffix == ".csv":
+        return _read_series_csv(path)
+    raise ValueError(f"load_series: {path} must end in .json, .csv or .npz")
+
+
+def _read_series_json(path: Path) -> dict[str, np.ndarray]:
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not a jaxballast series file (not JSON)") from err
+    if not isinstance(doc, dict) or doc.get("format") != SERIES_FORMAT:
+        raise ValueError(f"{path} is not a jaxballast series file")
+    if doc.get("version") != VERSION:
+        raise ValueError(
+            f"{path} has series-file version {doc.get('version')!r}; this jaxballast reads "
+            f"version {VERSION}"
+        )
+    to_float = lambda x: float(x) if isinstance(x, str) else x
+    return {
+        k: np.asarray([to_float(x) for x in col], dtype=doc["dtypes"][k])
+        for k, col in doc["columns"].items()
+    }
+
+
+def _read_series_csv(path: Path) -> dict[str, np.ndarray]:
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    if not rows:
+        raise ValueError(f"{path} is empty; expected a header row of series names")
+    names, body = rows[0], rows[1:]
+    try:
+        values = np.asarray([[float(x) for x in r] for r in body], dtype=np.float64)
+    except ValueError as err:
+        raise ValueError(f"{path}: every value below the header must be a number") from err
+    values = values.reshape(len(body), len(names))
+    return {k: values[:, i] for i, k in enumerate(names)}

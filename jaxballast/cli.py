@@ -1,0 +1,373 @@
+"""The ``jaxballast`` command. ``jaxballast fill`` drops grains into a box until they settle,
+prints headline metrics and writes pictures, metrics and the final state.
+
+The bed region. Porosity is measured in the box interior ``x0 <= x <= x1`` (between the
+walls) from the floor ``y = 0`` up to ``h - d``: ``h`` is the bed's surface height, the mean
+over columns one mean grain size wide of :func:`~jaxballast._metrics.surface_height`, and
+``d`` the mean grain size (mean circumscribed diameter ``2 R``). Leaving out the top grain
+layer keeps the loose, uneven surface out of the bed's porosity. A bed lower than one grain
+size has no region (porosity ``null``).
+
+This is a thin edge (STYLE.md habit 14): it calls the library and never the reverse.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["main", "build_parser", "OUTPUTS"]
+
+OUTPUTS = ("fill.png", "series.png", "metrics.json", "state.npz")
+
+
+# --------------------------------------------------------------------------------------------
+# Arguments
+
+
+def _ranged(kind, low, high=math.inf, low_open=False, unit=""):
+    """An argparse type: a `kind` (int or float) in ``[low, high]`` (``(low, high]`` with
+    `low_open`); the error message states the allowed range."""
+    bracket = "(" if low_open else "["
+    hi = "inf)" if high == math.inf else f"{high:g}]"
+    what = "an integer" if kind is int else "a number"
+    allowed = f"{what} in {bracket}{low:g}, {hi}" + (f" {unit}" if unit else "")
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {allowed}; got {text!r}") from None
+        ok = math.isfinite(value) and (value > low if low_open else value >= low) and value <= high
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be {allowed}; got {text!r}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in some messages
+    return parse
+
+
+_NUMBERS = (  # option, type, default, help
+    ("--n", _ranged(int, 1, 100_000), 300, "number of grains"),
+    ("--seed", _ranged(int, 0, 2**31 - 1), 0, "seed of the grain shapes and placement"),
+    ("--t-max", _ranged(float, 0, 1e4, low_open=True, unit="s"), 3.0,
+     "model time limit (s); the run stops earlier once the grains have settled"),
+    ("--k-c", _ranged(float, 0, 1e6, low_open=True, unit="rad/s"), 2000.0,
+     "partial contact frequency k_c (rad/s)"),
+    ("--beta", _ranged(float, 0, 10), 0.9, "contact damping as a fraction of critical"),
+    ("--friction", _ranged(float, 0, 10), 0.6, "Coulomb friction coefficient"),
+)  # fmt: skip
+
+
+def _add_fill_args(p: argparse.ArgumentParser):
+    for option, kind, default, text in _NUMBERS:
+        p.add_argument(option, type=kind, default=default, help=f"{text} (default {default:g})")
+    prec = p.add_mutually_exclusive_group()
+    prec.add_argument(
+        "--float64", dest="float64", action="store_true", default=True,
+        help="compute in float64 (default)",
+    )  # fmt: skip
+    prec.add_argument(
+        "--float32", dest="float64", action="store_false",
+        help="compute in float32 (faster, less accurate)",
+    )  # fmt: skip
+    p.add_argument(
+        "--color", choices=("force", "speed"), default="force",
+        help="colour grains by summed contact force or by speed (default force)",
+    )  # fmt: skip
+    p.add_argument(
+        "--out", type=Path, default=Path("runs/fill"), help="output folder (default runs/fill)"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result")
+    p.add_argument(
+        "--progress", action=argparse.BooleanOptionalAction, default=True,
+        help="show a progress bar (default on)",
+    )  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxballast`` argument parser (subcommand ``fill``)."""
+    parser = argparse.ArgumentParser(
+        prog="jaxballast", description="Simulate railway ballast as rigid polygonal grains."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    fill = sub.add_parser(
+        "fill", help="drop grains into a box until they settle",
+        description="Drop grains into a box under gravity until they settle or --t-max; print "
+        "headline metrics and write fill.png, series.png, metrics.json and state.npz to --out.",
+    )  # fmt: skip
+    _add_fill_args(fill)
+    fill.set_defaults(func=run_fill)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``jaxballast ARGS``. **Returns:** the exit code (0 fine, 2 bad
+    arguments or an existing result; argparse exits with 2 itself on bad arguments)."""
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+# --------------------------------------------------------------------------------------------
+# The fill command
+
+
+def run_fill(args: argparse.Namespace) -> int:
+    """``jaxballast fill``: check the outputs, simulate, report, write. **Returns:** exit code."""
+    paths = {name: args.out / name for name in OUTPUTS}
+    existing = [str(p) for p in paths.values() if p.exists()]
+    if existing and not args.overwrite:
+        print(
+            f"jaxballast fill: {args.out} already holds a result ({', '.join(existing)}); "
+            "pass --overwrite to replace it (nothing was written)",
+            file=sys.stderr,
+        )
+        return 2
+    with jax.enable_x64(args.float64):
+        result = _simulate_fill(args)
+        _print_metrics(result["metrics"])
+        _write_outputs(paths, result, args.overwrite)
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _simulate_fill(args) -> dict:
+    from . import Params
+    from .scenes import FillSpec, fill, fill_scene
+
+    params = Params(k_c=args.k_c, beta=args.beta, friction=args.friction)
+    scene, state, box = fill_scene(FillSpec(n_grains=args.n, seed=args.seed), params)
+    start = time.perf_counter()
+    run = fill(scene, state, t_max=args.t_max, n_saves=50, progress=args.progress)
+    jax.block_until_ready(run.final.q)
+    wall = time.perf_counter() - start
+    geo = _bed_geometry(run.scene, run.final, box)
+    metrics = _headline(run, state, geo, wall)
+    series = _series(run, state, geo)
+    config = _run_config(args, run, geo)
+    return dict(run=run, geo=geo, metrics=metrics, series=series, config=config, color=args.color)
+
+
+def _all_bodies(scene, state):
+    from ._dynamics import all_bodies
+
+    return all_bodies(scene, state.t, state.q, state.v)
+
+
+def _mean_grain_size(scene) -> float:
+    """Mean circumscribed diameter ``2 R`` (m) of the grains."""
+    return float(2.0 * jnp.mean(scene.shapes.radius[: scene.n_grains]))
+
+
+def _bed_height(scene, q_all, x_edges) -> jax.Array:
+    """Mean over columns of the surface height (m); an empty column counts as the floor."""
+    from ._metrics import surface_height
+
+    h = surface_height(scene.shapes, q_all, x_edges)
+    return jnp.mean(jnp.where(jnp.isfinite(h), h, 0.0))
+
+
+def _bed_geometry(scene, final, box) -> dict:
+    """Columns, bed height and the bed region ``(x0, 0, x1, h - d)`` of the settled bed."""
+    x0, y0, x1, _ = box
+    d = _mean_grain_size(scene)
+    n_cols = max(1, int(round((x1 - x0) / d)))
+    x_edges = jnp.linspace(x0, x1, n_cols + 1)
+    q_all, _ = _all_bodies(scene, final)
+    height = float(_bed_height(scene, q_all, x_edges))
+    top = height - d
+    region = (x0, y0, x1, top) if top > y0 else None
+    return dict(d=d, x_edges=x_edges, height=height, region=region)
+
+
+def _contact_stats(scene, state) -> dict:
+    from . import contacts_of
+    from ._metrics import coordination_number
+
+    cf = contacts_of(scene, state)
+    mag = jnp.where(cf.mask, jnp.linalg.norm(cf.force, axis=-1), 0.0)
+    z = coordination_number(scene.n_grains, cf.body_a, cf.body_b, cf.mask)
+    return dict(
+        coordination_number=float(z),
+        contacts=int(jnp.sum(cf.mask)),
+        max_contact_force=float(jnp.max(mag, initial=0.0)),
+    )
+
+
+def _headline(run, initial, geo, wall: float) -> dict:
+    """Headline metrics of the settled bed (SI units; see the module docstring)."""
+    from ._metrics import porosity, summary
+
+    scene, final, sol = run.scene, run.final, run.solution
+    q_all, v_all = _all_bodies(scene, final)
+    q0_all, _ = _all_bodies(scene, initial)
+    s = {k: float(v) for k, v in summary(scene.shapes, q_all, v_all, _region_or_box(geo)).items()}
+    region = geo["region"]
+    h0 = float(_bed_height(scene, q0_all, geo["x_edges"]))
+    return {
+        "grains": scene.n_grains,
+        "model_time_s": float(final.t),
+        "settled": bool(sol.settled),
+        "wall_time_s": wall,
+        "steps": int(sol.steps),
+        "porosity": float(porosity(scene.shapes, q_all, jnp.asarray(region))) if region else None,
+        "bed_height_m": geo["height"],
+        "settlement_m": h0 - geo["height"],
+        "kinetic_energy_J_per_m": s["kinetic_energy"],
+        "cog_height_m": s["cog_height"],
+        "mean_speed_m_per_s": s["mean_speed"],
+        "max_speed_m_per_s": s["max_speed"],
+        **_contact_stats(scene, final),
+    }
+
+
+def _region_or_box(geo) -> jax.Array:
+    """The bed region, or (no bed) a unit-height stand-in so the summary stays finite."""
+    x0, _, x1 = float(geo["x_edges"][0]), 0.0, float(geo["x_edges"][-1])
+    return jnp.asarray(geo["region"] or (x0, 0.0, x1, geo["d"]))
+
+
+def _series(run, initial, geo) -> dict[str, np.ndarray]:
+    """Metric series over the initial state and the saved snapshots (finite times only)."""
+    from ._metrics import series as metric_series
+
+    scene, sol = run.scene, run.solution
+    keep = np.isfinite(np.asarray(sol.ts))
+    ts = jnp.concatenate([initial.t[None], sol.ts[keep]])
+    qs = jnp.concatenate([initial.q[None], sol.q[keep]])
+    vs = jnp.concatenate([initial.v[None], sol.v[keep]])
+    qs_all, vs_all = _with_boundaries(scene, initial, qs, vs)
+    out = metric_series(scene.shapes, qs_all, vs_all, _region_or_box(geo))
+    if geo["region"] is None:
+        out.pop("porosity")
+    heights = jax.vmap(lambda q: _bed_height(scene, q, geo["x_edges"]))(qs_all)
+    return {"t": np.asarray(ts), "bed_height": np.asarray(heights)} | {
+        k: np.asarray(v) for k, v in out.items()
+    }
+
+
+def _with_boundaries(scene, state, qs, vs):
+    """Append the (fixed) boundary poses and velocities to ``(T, grains, 3)`` snapshots."""
+    qb, vb = (a[scene.n_grains :] for a in _all_bodies(scene, state))
+    tile = lambda g, b: jnp.concatenate([g, jnp.broadcast_to(b, (g.shape[0],) + b.shape)], 1)
+    return tile(qs, qb), tile(vs, vb)
+
+
+def _run_config(args, run, geo) -> dict:
+    scene = run.scene
+    return {
+        "n_grains": args.n,
+        "seed": args.seed,
+        "t_max_s": args.t_max,
+        "k_c_rad_per_s": args.k_c,
+        "beta": args.beta,
+        "friction": args.friction,
+        "dtype": str(run.final.q.dtype),
+        "physics": dataclasses.asdict(scene.config),
+        "capacity": dataclasses.asdict(scene.capacity),
+        "buffer_retries": run.retries,
+        "mean_grain_size_m": geo["d"],
+        "bed_region_m": list(geo["region"]) if geo["region"] else None,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Output
+
+
+_LABELS = {
+    "grains": ("grains", "{}"),
+    "model_time_s": ("model time reached", "{:.4g} s"),
+    "settled": ("settled", "{}"),
+    "wall_time_s": ("wall time", "{:.1f} s"),
+    "steps": ("steps", "{}"),
+    "porosity": ("porosity (bed region)", "{:.4f}"),
+    "bed_height_m": ("bed height", "{:.4g} m"),
+    "settlement_m": ("settlement of the surface", "{:.4g} m"),
+    "kinetic_energy_J_per_m": ("kinetic energy", "{:.3g} J/m"),
+    "cog_height_m": ("COG height", "{:.4g} m"),
+    "mean_speed_m_per_s": ("mean speed", "{:.3g} m/s"),
+    "max_speed_m_per_s": ("max speed", "{:.3g} m/s"),
+    "coordination_number": ("coordination number", "{:.3f}"),
+    "contacts": ("active contact points", "{}"),
+    "max_contact_force": ("max contact force", "{:.4g} N/m"),
+}
+
+
+def _print_metrics(metrics: dict):
+    for key, value in metrics.items():
+        label, fmt = _LABELS[key]
+        text = "n/a (bed lower than one grain)" if value is None else fmt.format(value)
+        if key == "settled":
+            text = "yes" if value else "no"
+        print(f"{label:>27}: {text}")
+
+
+def _json_safe(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def _fill_figure(result):
+    from . import contacts_of, viz
+    from ._metrics import contact_force_per_grain, force_chain_segments
+
+    run, color = result["run"], result["color"]
+    scene, final = run.scene, run.final
+    q_all, v_all = _all_bodies(scene, final)
+    cf = contacts_of(scene, final)
+    if color == "force":
+        values = contact_force_per_grain(scene.n_bodies, cf.body_a, cf.body_b, cf.force, cf.mask)
+        label = "summed contact force (N/m)"
+    else:
+        values, label = jnp.linalg.norm(v_all[:, :2], axis=-1), "speed (m/s)"
+    ax = viz.plot_grains(scene.shapes, q_all, values, label=label)
+    chains = force_chain_segments(q_all, cf.body_a, cf.body_b, cf.force, cf.mask, scene.n_grains)
+    viz.plot_force_chains(chains, ax=ax)
+    ax.set_title(f"fill: {scene.n_grains} grains at t = {float(final.t):.3g} s")
+    return ax
+
+
+def _write_png(path: Path, fig, overwrite: bool):
+    from ._io import atomic_write
+
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=150), overwrite)
+
+
+def _write_outputs(paths: dict[str, Path], result: dict, overwrite: bool):
+    """Write the four outputs, each atomically (see :func:`jaxballast._io.atomic_write`)."""
+    from ._io import atomic_write, save
+
+    run = result["run"]
+    _write_png(paths["fill.png"], _fill_figure(result).figure, overwrite)
+    _write_png(paths["series.png"], _series_figure(result["series"]), overwrite)
+    doc = {"metrics": result["metrics"], "config": result["config"]}
+    text = json.dumps(_json_safe(doc), indent=2).encode()
+    atomic_write(paths["metrics.json"], lambda f: f.write(text), overwrite)
+    save(paths["state.npz"], run.scene, run.final, series=result["series"], overwrite=overwrite)
+
+
+def _series_figure(series: dict):
+    from . import viz
+
+    shown = {k: v for k, v in series.items() if k != "t"}
+    return viz.plot_series(series["t"], shown)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
