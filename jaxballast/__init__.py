@@ -5,25 +5,46 @@ Pipeline: geometry -> broadphase -> narrowphase -> forces -> integrators -> scen
 -> viz. See the README for a tour.
 """
 
-from ._boundaries import Motion as Motion, box_polygons as box_polygons
-from ._broadphase import Pairs as Pairs, brute_force_pairs as brute_force_pairs
-from ._broadphase import cell_list_pairs as cell_list_pairs, find_pairs as find_pairs
-from ._config import Capacity as Capacity, Params as Params, PhysicsConfig as PhysicsConfig
-from ._contacts import ContactState as ContactState, Flags as Flags
-from ._dynamics import Kin as Kin, Status as Status
+from ._boundaries import Motion as Motion
+from ._boundaries import box_polygons as box_polygons
+from ._broadphase import Pairs as Pairs
+from ._broadphase import brute_force_pairs as brute_force_pairs
+from ._broadphase import cell_list_pairs as cell_list_pairs
+from ._broadphase import find_pairs as find_pairs
+from ._config import Capacity as Capacity
+from ._config import Params as Params
+from ._config import PhysicsConfig as PhysicsConfig
+from ._contacts import ContactState as ContactState
+from ._contacts import Flags as Flags
+from ._dynamics import Kin as Kin
+from ._dynamics import Status as Status
 from ._forces import ContactForces as ContactForces
-from ._geometry import Shapes as Shapes, chamfer as chamfer, mass_properties as mass_properties
-from ._geometry import pack_shapes as pack_shapes, validate_polygon as validate_polygon
+from ._geometry import Shapes as Shapes
+from ._geometry import chamfer as chamfer
+from ._geometry import mass_properties as mass_properties
+from ._geometry import pack_shapes as pack_shapes
+from ._geometry import validate_polygon as validate_polygon
 from ._geometry import world_vertices as world_vertices
-from ._grading import Grading as Grading, generate_polygons as generate_polygons
+from ._grading import Grading as Grading
+from ._grading import generate_polygons as generate_polygons
 from ._grading import sieve_size as sieve_size
-from ._io import load as load, load_series as load_series, save as save
+from ._io import load as load
+from ._io import load_series as load_series
+from ._io import save as save
 from ._io import save_series as save_series
-from ._scene import Scene as Scene, make_scene as make_scene
-from ._simulate import Run as Run, Settle as Settle, SimulationError as SimulationError
-from ._simulate import Solution as Solution, State as State, initial_state as initial_state
-from ._simulate import simulate as simulate, solve as solve, stable_step as stable_step
-from ._simulate import boundary_reactions as boundary_reactions, contacts_of as contacts_of
+from ._scene import Scene as Scene
+from ._scene import make_scene as make_scene
+from ._simulate import Run as Run
+from ._simulate import Settle as Settle
+from ._simulate import SimulationError as SimulationError
+from ._simulate import Solution as Solution
+from ._simulate import State as State
+from ._simulate import boundary_reactions as boundary_reactions
+from ._simulate import contacts_of as contacts_of
+from ._simulate import initial_state as initial_state
+from ._simulate import simulate as simulate
+from ._simulate import solve as solve
+from ._simulate import stable_step as stable_step
 from .integrators import SemiImplicitEuler as SemiImplicitEuler
 
 __version__ = "0.1.0"

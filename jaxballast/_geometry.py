@@ -293,7 +293,8 @@ def concat_shapes(a: Shapes, b: Shapes) -> Shapes:
         raise ValueError(
             f"concat_shapes: vertex capacities differ ({a.max_vertices} vs {b.max_vertices})"
         )
-    return Shapes(**{k: jnp.concatenate([getattr(a, k), getattr(b, k)]) for k in a.__dataclass_fields__})
+    keys = a.__dataclass_fields__
+    return Shapes(**{k: jnp.concatenate([getattr(a, k), getattr(b, k)]) for k in keys})
 
 
 def rotation(phi: Float[Array, "..."]) -> Float[Array, "... 2 2"]:

@@ -59,7 +59,8 @@ class Settle:
     def __post_init__(self):
         if not (math.isfinite(self.kinetic_energy) and self.kinetic_energy > 0):
             raise ValueError(
-                f"Settle.kinetic_energy must be a finite energy > 0 (J/m); got {self.kinetic_energy!r}"
+                "Settle.kinetic_energy must be a finite energy > 0 (J/m); "
+                f"got {self.kinetic_energy!r}"
             )
         if not (math.isfinite(self.min_time) and self.min_time >= 0):
             raise ValueError(f"Settle.min_time must be >= 0 (s); got {self.min_time!r}")

@@ -36,7 +36,8 @@ def test_one_grain_settles_on_the_floor():
     run = fill(scene, state, t_max=1.0, n_saves=5)
     sol = run.solution
     assert bool(sol.settled)
-    y_min = float(np.min(jb.world_vertices(scene.shapes, _all_q(run))[0, : int(scene.shapes.count[0]), 1]))
+    verts = jb.world_vertices(scene.shapes, _all_q(run))[0, : int(scene.shapes.count[0])]
+    y_min = float(np.min(verts[:, 1]))
     assert -1e-3 < y_min < 1e-4  # resting on the floor at y = 0, a tiny elastic overlap
 
 

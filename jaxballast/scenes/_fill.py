@@ -21,10 +21,11 @@ __all__ = ["FillSpec", "place_above", "fill_scene", "fill"]
 class FillSpec:
     """A box-filling scene.
 
-    **Fields:** `n_grains`; `grading` (:class:`Grading`); `width` inner box width (m, default:
-    about 12 mean grain sizes per row... sized from ``n_grains`` when None); `wall_height` (m,
-    default: twice the expected bed height); `density` (kg/m^2 per m); `seed`; `gap` spacing
-    between placed grains as a fraction of the largest grain size.
+    **Fields:** `n_grains`; `grading` (:class:`Grading`); `width` inner box width (m; None:
+    ``max(3 d_max, 1.2 d_mean sqrt(n_grains))``, a bed about as high as it is wide);
+    `wall_height` (m; None: twice the expected bed height); `density` (kg/m^2 per m
+    thickness); `seed`; `gap` spacing between placed grains as a fraction of the largest
+    grain size.
     """
 
     n_grains: int = 300
@@ -57,7 +58,9 @@ def place_above(polygons, x0: float, width: float, y0: float, gap: float, seed: 
     cell = 2.0 * r_max * (1.0 + gap)
     per_row = max(1, int(width // cell))
     if width < 2 * r_max:
-        raise ValueError(f"box width {width:g} m is smaller than the largest grain ({2 * r_max:g} m)")
+        raise ValueError(
+            f"box width {width:g} m is smaller than the largest grain ({2 * r_max:g} m)"
+        )
     x_pad = 0.5 * (width - per_row * cell)
     out = []
     for k, p in enumerate(polygons):
