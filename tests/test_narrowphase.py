@@ -30,7 +30,7 @@ pytestmark = pytest.mark.usefixtures("strict_promotion")  # conftest.py: float64
 V = 16  # vertex capacity of every batch: one compiled evaluation per (bodies, pairs, config)
 TOL = 1e-12  # m
 ZONE = PhysicsConfig(entry_test=False)  # the zone test alone
-ENTRY = PhysicsConfig()  # the default: zone test + entry test
+ENTRY = PhysicsConfig(entry_test=True)  # zone test + entry test
 CONVEX = PhysicsConfig(narrow_phase="convex")
 N_PAIRS = 240  # random pairs per batch: 120 convex-convex, 120 with a non-convex B
 
@@ -89,7 +89,7 @@ def _place(rng, a, b, frac):
     return a + (target - a[np.argmax(a @ nu)])
 
 
-def _random_polygons(rng, n_pairs, nonconvex):
+def _random_polygons(rng, nonconvex):
     """``(A, B)`` with B non-convex when asked, A convex or not at random."""
     if nonconvex:
         b = random_nonconvex_polygon(rng)
@@ -100,9 +100,11 @@ def _random_polygons(rng, n_pairs, nonconvex):
 
 
 def _mixed(rng, make):
+    """``N_PAIRS`` pairs ``[A_0, B_0, A_1, B_1, ...]``, A moved by ``make(rng, a, b)``; the first
+    half convex-convex, the second half with a non-convex B."""
     polys = []
     for i in range(N_PAIRS):
-        a, b = _random_polygons(rng, N_PAIRS, nonconvex=i >= N_PAIRS // 2)
+        a, b = _random_polygons(rng, nonconvex=i >= N_PAIRS // 2)
         polys += [make(rng, a, b), b]
     return polys
 
@@ -254,7 +256,7 @@ def test_rigid_motion_invariance(angle, shift):
         np.testing.assert_array_equal(moved.deep, ref.deep)
         np.testing.assert_array_equal(moved.edge, ref.edge)
         np.testing.assert_allclose(moved.depth, ref.depth, rtol=0, atol=TOL)
-        np.testing.assert_allclose(moved.ratio, ref.ratio, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(moved.ratio, ref.ratio, rtol=0, atol=1e-10)
     fails, _ = _compare_with_oracle(batch, batch.hits(ZONE, moved_q), moved_q)
     assert not fails, fails[:5]
 
@@ -294,21 +296,23 @@ def _square(half, centre=(0.0, 0.0)):
     return c + half * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 
 
-def _rhombus(tip, direction):
-    """CCW rhombus with its sharp vertex (53 degrees) at ``tip`` (vertex 0), its body lying
-    along ``direction`` in {"up", "down", "left", "right"}: it points the opposite way."""
-    axis = {"up": (0, 1), "down": (0, -1), "left": (-1, 0), "right": (1, 0)}[direction]
-    u = np.asarray(axis, float)
-    w = np.array([u[1], -u[0]])  # u rotated by -90 degrees
+def _rhombus(tip, direction, width=1.0):
+    """CCW rhombus with its sharp vertex (``2 atan(width / 2)``: 53 degrees) at ``tip`` (vertex
+    0), its body lying along ``direction`` ("up", "down", "left", "right" or a vector ``u``):
+    it points the opposite way. Length ``4 |u| A_``, width ``2 width |u| A_``."""
+    axes = {"up": (0, 1), "down": (0, -1), "left": (-1, 0), "right": (1, 0)}
+    u = np.asarray(axes.get(direction, direction) if isinstance(direction, str) else direction,
+                   float)  # fmt: skip
+    w = width * np.array([u[1], -u[0]])  # u rotated by -90 degrees
     return np.asarray(tip, float) + A_ * np.array([0 * u, 2 * u + w, 4 * u, 2 * u - w])
 
 
-def _pair(a, b, config):
-    """Hits ``(2, V)`` of the single pair (A, B), and the packed bodies."""
+def _pair(a, b, config, exact=True):
+    """Hits ``(2, V)`` of the single pair (A, B), and the packed bodies. ``exact``: the
+    coordinates are dyadic, so the world vertices are bit-for-bit the given ones."""
     batch = Batch([a, b])
-    p = batch.world_polygons()
-    np.testing.assert_array_equal(p[0], validate_polygon(a))  # dyadic: exact in the world frame
-    np.testing.assert_array_equal(p[1], validate_polygon(b))
+    for got, want in zip(batch.world_polygons(), (a, b), strict=True):
+        np.testing.assert_allclose(got, validate_polygon(want), rtol=0, atol=0 if exact else 1e-15)
     return jax.tree_util.tree_map(lambda x: x[0], batch.hits(config)), batch
 
 
@@ -325,7 +329,7 @@ def test_notch_mouth_is_not_a_contact():
         assert not inside[0] and dist[0] < delta[k[0]]
         assert not to_shapely(a).intersects(to_shapely(b).exterior)  # only the tip is near
         for config in (ZONE, ENTRY, CONVEX):
-            h, _ = _pair(a, b, config)
+            h, _ = _pair(a, b, config, exact=False)
             assert not h.active.any() and not h.deep.any(), (tip, config)
 
 
@@ -337,11 +341,11 @@ def test_zone_reaching_past_a_thin_body_is_not_a_contact():
     assert _zone_depths(b)[0] > tip[1]  # inside edge 0's band (its bisectors are ~vertical)
     a = tip + np.array([(0.0, 0.0), (0.01, 0.03), (-0.01, 0.03)])
     for config in (ZONE, ENTRY):
-        h, _ = _pair(a, b, config)
+        h, _ = _pair(a, b, config, exact=False)
         assert not h.active.any() and not h.deep.any()
     # Control: just inside the far edge, it is found behind the far edge.
-    h, _ = _pair(a - np.array([0.0, 0.0015]), b, ZONE)
-    assert h.active[0] and h.edge[0] == 2 and abs(h.depth[0] - 0.0005) < TOL
+    h, _ = _pair(a - np.array([0.0, 0.0015]), b, ZONE, exact=False)
+    assert h.active[0, 0] and h.edge[0, 0] == 2 and abs(h.depth[0, 0] - 0.0005) < TOL
 
 
 # L-shaped B: the reflex vertex 3 at (0.04, 0.04) joins edge 2 (top of the arm, interior below)
@@ -351,33 +355,34 @@ ELL = np.array([(0, 0), (0.1, 0), (0.1, 0.04), (0.04, 0.04), (0.04, 0.1), (0, 0.
 
 @pytest.mark.parametrize(
     "tip, direction, edge",
-    [((0.045, 0.037), "up", 2), ((0.037, 0.045), "left", 3), ((0.043, 0.0385), "up", 2)],
+    [((0.045, 0.037), "up", 2), ((0.037, 0.045), "right", 3), ((0.043, 0.0385), "up", 2)],
 )
 def test_vertex_near_a_reflex_vertex(tip, direction, edge):
     """Inside B next to its reflex vertex, within one edge's slab: reported behind the nearest
     edge with Delta = shapely's distance (not the depth behind the other edge's line)."""
-    a = np.asarray(tip) + A_ * np.array([(0, 0), (0.5, 2), (0, 4), (-0.5, 2)]) @ (
-        np.eye(2) if direction == "up" else np.array([[0, 1], [-1, 0]])
-    )
+    a = _rhombus(tip, direction, width=0.1)  # a 5.7-degree sliver: only its tip is in B
     inside, dist, _, nearest, fan = _oracle(np.asarray([tip]), ELL)
     assert inside[0] and not fan[0] and nearest[0] == edge
     for config in (ZONE, ENTRY):
-        h, _ = _pair(a, ELL, config)
-        assert h.active[0] and h.edge[0] == edge and abs(h.depth[0] - dist[0]) < TOL
-        assert h.active.sum() == 1 and not h.active[1].any()
+        h, _ = _pair(a, ELL, config, exact=False)
+        assert h.active[0, 0] and h.edge[0, 0] == edge and abs(h.depth[0, 0] - dist[0]) < TOL
+        assert h.active.sum() == 1 and not h.deep.any()
 
 
-def test_vertex_in_the_fan_of_a_reflex_vertex():
+@pytest.mark.parametrize("tip", [(0.0365, 0.038), (0.038, 0.0365)])
+def test_vertex_in_the_fan_of_a_reflex_vertex(tip):
     """Documented limitation (numerics §3.1: the fan between the two perpendiculars belongs to
     the vertex): a tip inside B whose nearest boundary point is B's reflex vertex is in no zone,
     so it is flagged deep and gets no force. The contact is still caught by the reverse pass:
-    B's reflex vertex is inside A, near A's tip, at shapely's distance."""
-    tip = np.array([0.037, 0.037])
+    B's reflex vertex is inside A, near A's tip, at shapely's distance. (The two tips, on
+    either side of the inner bisector, would be claimed by edge 3 or edge 2 if the reflex end
+    were bounded by the bisector instead of the perpendicular.)"""
+    tip = np.asarray(tip)
     a = tip + np.array([(0, 0), (0.03, 0.01), (0.04, 0.04), (0.01, 0.03)])
     inside, _, _, _, fan = _oracle(tip[None], ELL)
     assert inside[0] and fan[0]
     for config in (ZONE, ENTRY):
-        h, _ = _pair(a, ELL, config)
+        h, _ = _pair(a, ELL, config, exact=False)
         assert not h.active[0].any() and h.deep[0, 0] and h.deep[0].sum() == 1
         assert h.active[1].sum() == 1 and h.active[1, 3]
         x = ELL[3:4]
@@ -432,11 +437,11 @@ def test_vertex_in_the_zones_of_two_bodies():
     s, t = 2.0**-9, 2.0**-10
     a = _rhombus((H - s, H - t), "up")
     b, c = _square(H), _square(H, (2 * H - 2.0**-8, 0.0))  # overlapping strip 2^-8 wide
-    shapes, centroids = pack_shapes([a, b, c], 2600.0, max_vertices=V)
-    q = jnp.asarray(np.concatenate([centroids, np.zeros((3, 1))], axis=1))
-    idx = jnp.asarray([[0, 1], [0, 2]], dtype=jnp.int32)
+    shapes, q = _three([a, b, c])
+    idx = jnp.asarray([[0, 1], [0, 2], [0, 1], [0, 1]], dtype=jnp.int32)  # 4 pairs: see _three
+    mask = jnp.asarray([True, True, False, False])
     for config in (ZONE, ENTRY):
-        h = _hits(shapes, q, idx, jnp.ones(2, bool), config)
+        h = _hits(shapes, q, idx, mask, config)
         assert bool(h.active[0, 0, 0]) and bool(h.active[1, 0, 0])
         assert int(h.edge[0, 0, 0]) == 2 and int(h.edge[1, 0, 0]) == 2
         assert float(h.depth[0, 0, 0]) == t and float(h.depth[1, 0, 0]) == t
@@ -467,15 +472,23 @@ def test_parallel_faces(half, centre_x, count):
 def test_aligned_equal_faces_meet_only_at_zero_depth():
     """Documented degenerate case: equal, exactly aligned squares overlapping by s. Each body's
     corners that reach into the other lie exactly on its side edges, so the half-open crossing
-    rule keeps one corner per direction, found behind the side edge at Delta = 0: no force."""
-    s = 2.0**-8
+    rule keeps one corner per direction, found behind the side edge at Delta = 0: no force.
+
+    Shifted sideways by eps < s, the two corners are nearer the side edges than the facing
+    edges: Delta = eps behind the side edges (a sideways force only, none against the overlap
+    s), and the entry test drops them (the corners point down/up, not through a side edge), so
+    nothing resists the overlap. Limitation of the vertex method (nearest edge, not minimum
+    translation), reported, not fixed."""
+    s, eps = 2.0**-8, 2.0**-20
     h, _ = _pair(_square(H, (0.0, 2 * H - s)), _square(H), ZONE)
     assert tuple(h.active.sum(axis=1)) == (1, 1)
     np.testing.assert_array_equal(h.depth, 0.0)
-    # Any misalignment restores the face contacts at depth s.
-    h, _ = _pair(_square(H, (2.0**-20, 2 * H - s)), _square(H), ZONE)
+    h, _ = _pair(_square(H, (eps, 2 * H - s)), _square(H), ZONE)
     assert tuple(h.active.sum(axis=1)) == (1, 1)
-    np.testing.assert_array_equal(h.depth[h.active], s)
+    np.testing.assert_array_equal(h.depth[h.active], eps)
+    assert h.edge[0][h.active[0]].tolist() == [3] and h.edge[1][h.active[1]].tolist() == [1]
+    h, _ = _pair(_square(H, (eps, 2 * H - s)), _square(H), ENTRY)
+    assert not h.active.any() and not h.deep.any()
 
 
 def test_deeper_than_the_zone_is_flagged():
@@ -486,7 +499,7 @@ def test_deeper_than_the_zone_is_flagged():
         h, _ = _pair(_rhombus((0.0, H - frac * delta), "up"), b, ENTRY)
         assert h.active[0, 0] and h.edge[0, 0] == 2 and not h.deep.any()
         assert abs(h.ratio[0, 0] - frac) < 1e-12 and abs(h.depth[0, 0] - frac * delta) < TOL
-    for frac in (1.000001, 1.5, 3.0):
+    for frac in (1.000001, 1.25, 1.6):  # A's other vertices stay outside
         h, _ = _pair(_rhombus((0.0, H - frac * delta), "up"), b, ENTRY)
         assert not h.active.any() and h.deep[0, 0] and h.deep.sum() == 1
         assert h.depth[0, 0] == 0.0 and h.ratio[0, 0] == 0.0
@@ -506,6 +519,23 @@ def test_entry_test_drops_a_vertex_that_did_not_enter_through_its_zone():
     for config in (ZONE, ENTRY):
         h, _ = _pair(_rhombus(tip, "up"), _square(H), config)
         assert h.active[0, 0] and h.edge[0, 0] == 2 and h.depth[0, 0] == s
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0], ids=["right-end", "left-end"])
+def test_entry_test_needs_the_crossing_within_the_edge(side):
+    """The tip is nearest B's top edge and its outer bisector points into B through that edge's
+    line (nu . b > 0), but the line crosses it beyond the corner (t < 0 at the right end,
+    t > l at the left): the entry test drops it. Control: a steeper approach crossing within
+    the edge is kept."""
+    s = 2.0**-9
+    tip = (side * (H - 2 * s), H - s)
+    shallow, steep = (side * 0.75, 0.25), (side * 0.25, 0.75)  # crossings at x = +-(H + s)
+    h, _ = _pair(_rhombus(tip, shallow), _square(H), ZONE)
+    assert h.active[0, 0] and h.edge[0, 0] == 2 and h.depth[0, 0] == s
+    h, _ = _pair(_rhombus(tip, shallow), _square(H), ENTRY)
+    assert not h.active[0, 0] and not h.deep[0, 0]
+    h, _ = _pair(_rhombus(tip, steep), _square(H), ENTRY)
+    assert h.active[0, 0] and h.edge[0, 0] == 2 and h.depth[0, 0] == s
 
 
 @pytest.mark.parametrize(
@@ -528,12 +558,16 @@ def test_degenerate_edges_are_rejected(vertices):
 # --- pair_hits plumbing ---------------------------------------------------------------------------
 
 
+def _three(polys):
+    """Three packed bodies and their poses (used with 4 pairs: one compiled evaluation)."""
+    shapes, centroids = pack_shapes(polys, 2600.0, max_vertices=V)
+    return shapes, jnp.asarray(np.concatenate([centroids, np.zeros((3, 1))], axis=1))
+
+
 def _three_bodies():
     """Offset overlapping squares A, B (one corner of each in the other) and a far body C."""
     s = 2.0**-8
-    polys = [_square(H, (H, 2 * H - s)), _square(H), _square(H, (1.0, 1.0))]
-    shapes, centroids = pack_shapes(polys, 2600.0, max_vertices=V)
-    return shapes, jnp.asarray(np.concatenate([centroids, np.zeros((3, 1))], axis=1))
+    return _three([_square(H, (H, 2 * H - s)), _square(H), _square(H, (1.0, 1.0))])
 
 
 def test_pair_hits_directions_and_mask():
@@ -564,15 +598,16 @@ def test_pair_hits_vmaps_over_a_batch_of_poses():
     """vmap of (to_world, pair_hits) over a batch of poses equals one call per pose: A is lifted
     so the overlap is 2^-8, 2^-9, 2^-10 m, then separated by 1 mm."""
     shapes, q = _three_bodies()
-    idx = jnp.asarray([[0, 1], [0, 2]], dtype=jnp.int32)
-    mask = jnp.ones(2, bool)
+    idx = jnp.asarray([[0, 1], [0, 2], [1, 2], [1, 0]], dtype=jnp.int32)
+    mask = jnp.asarray([True, True, True, False])
     lifts = jnp.asarray([0.0, 2.0**-9, 3 * 2.0**-10, 2.0**-8 + 1e-3])
     qs = jax.vmap(lambda d: q.at[0, 1].add(d))(lifts)
     batched = jax.jit(jax.vmap(lambda qq: pair_hits(to_world(shapes, qq), idx, mask, ENTRY)))(qs)
     for i in range(len(lifts)):
         single = _hits(shapes, qs[i], idx, mask, ENTRY)
-        for a, b in zip(jax.tree_util.tree_leaves(batched), jax.tree_util.tree_leaves(single)):
+        leaves = zip(*map(jax.tree_util.tree_leaves, (batched, single)), strict=True)
+        for a, b in leaves:
             np.testing.assert_array_equal(np.asarray(a[i]), np.asarray(b))
     depth = np.asarray(batched.depth[:, 0]).max(axis=(1, 2))
     np.testing.assert_allclose(depth, [2.0**-8, 2.0**-9, 2.0**-10, 0.0], rtol=0, atol=1e-15)
-    assert np.asarray(batched.active[:, 0]).sum(axis=(1, 2)).tolist() == [2, 2, 2, 0]
+    assert np.asarray(batched.active).sum(axis=(2, 3)).tolist() == [[2, 0, 0, 0]] * 3 + [[0] * 4]

@@ -50,27 +50,31 @@ class FillSpec:
 
 
 def place_above(polygons, x0: float, width: float, y0: float, gap: float, seed: int):
-    """Translate body-frame polygons onto a grid of rows above height ``y0`` within
-    ``[x0, x0 + width]``, with a random rotation each; no two overlap (each sits in its own
-    square cell of side ``2 R_max (1 + gap)``). Returns world-coordinate polygons."""
+    """Translate body-frame polygons, each turned by a random angle, onto shelves (rows)
+    above height ``y0`` within ``[x0, x0 + width]`` (m). Grains sit side by side by their
+    bounding boxes with a gap of ``gap`` times the largest grain size; each row is as high as
+    its tallest grain. No two overlap. Returns world-coordinate polygons."""
     rng = np.random.default_rng(seed + 7919)
-    r_max = max(float(np.linalg.norm(p, axis=1).max()) for p in polygons)
-    cell = 2.0 * r_max * (1.0 + gap)
-    per_row = max(1, int(width // cell))
-    if width < 2 * r_max:
-        raise ValueError(
-            f"box width {width:g} m is smaller than the largest grain ({2 * r_max:g} m)"
-        )
-    x_pad = 0.5 * (width - per_row * cell)
-    out = []
-    for k, p in enumerate(polygons):
-        row, col = divmod(k, per_row)
-        cx = x0 + x_pad + (col + 0.5) * cell
-        cy = y0 + (row + 0.5) * cell
-        a = rng.uniform(0, 2 * np.pi)
-        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-        out.append(p @ rot.T + np.array([cx, cy]))
+    turned = [_turn(p, rng.uniform(0, 2 * np.pi)) for p in polygons]
+    spans = [np.ptp(p, axis=0) for p in turned]
+    size = max(float(np.max(sp)) for sp in spans)
+    if width < size * (1 + 2 * gap):
+        raise ValueError(f"box width {width:g} m is smaller than the largest grain ({size:g} m)")
+    pad = gap * size
+    out, x, y, row_h = [], x0 + pad, y0 + pad, 0.0
+    for p, (w, h) in zip(turned, spans, strict=True):
+        if x + w + pad > x0 + width:
+            x, y, row_h = x0 + pad, y + row_h + pad, 0.0
+        low = p.min(axis=0)
+        out.append(p - low + np.array([x, y]))
+        x += w + pad
+        row_h = max(row_h, h)
     return out
+
+
+def _turn(p, a):
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    return p @ rot.T
 
 
 def fill_scene(
