@@ -232,8 +232,9 @@ def _headline(run, initial, geo, wall: float) -> dict:
 
 
 def _region_or_box(geo) -> jax.Array:
-    """The bed region, or (no bed) a unit-height stand-in so the summary stays finite."""
-    x0, _, x1 = float(geo["x_edges"][0]), 0.0, float(geo["x_edges"][-1])
+    """The bed region, or (no bed) one grain size of the box as a stand-in so that
+    :func:`~jaxballast._metrics.summary` stays finite (its porosity is then not reported)."""
+    x0, x1 = float(geo["x_edges"][0]), float(geo["x_edges"][-1])
     return jnp.asarray(geo["region"] or (x0, 0.0, x1, geo["d"]))
 
 

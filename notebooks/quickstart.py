@@ -77,6 +77,6 @@ viz.save(ax, OUT / "grains.png", overwrite=True)
 jb.save(OUT / "state.npz", run.scene, final, overwrite=True)
 scene2, state2 = jb.load(OUT / "state.npz")
 dt = float(jb.stable_step(scene2.params, scene2.shapes, scene2.n_grains))
-a = jb.solve(run.scene, final, 20, dt).final
-b = jb.solve(scene2, state2, 20, dt).final
+a = jb.solve(run.scene, final, 50, dt).final
+b = jb.solve(scene2, state2, 50, dt).final
 print("continued identically:", bool(jnp.array_equal(a.q, b.q) & jnp.array_equal(a.v, b.v)))

@@ -92,3 +92,15 @@ def test_needs_a_command(capsys):
         cli.main([])
     assert exc.value.code == 2
     assert "COMMAND" in capsys.readouterr().err
+
+
+def test_defaults_and_precision_flags():
+    parse = lambda *a: cli.build_parser().parse_args(["fill", *a])
+    args = parse()
+    assert (args.n, args.seed, args.t_max, args.k_c, args.beta, args.friction) == (
+        300, 0, 3.0, 2000.0, 0.9, 0.6
+    )
+    assert args.float64 and args.progress and not args.overwrite
+    assert str(args.out) == "runs/fill"
+    assert parse("--float32").float64 is False and parse("--float64").float64 is True
+    assert parse("--no-progress").progress is False

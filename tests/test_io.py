@@ -16,7 +16,7 @@ N_STEPS = 50
 @pytest.fixture(scope="module")
 def moved():
     """A tiny fill scene after 50 steps (grains falling, a live contact state) and its dt."""
-    scene, state, _ = fill_scene(FillSpec(n_grains=4, seed=3))
+    scene, state, _ = fill_scene(FillSpec(n_grains=4, seed=0))
     dt = float(jb.stable_step(scene.params, scene.shapes, scene.n_grains))
     state = jb.solve(scene, state, N_STEPS, dt).final
     return scene, state, dt
