@@ -73,6 +73,9 @@ class Capacity:
     - `pairs`: capacity of the grain-grain candidate pair list.
     - `cell`: grains one grid cell can hold.
     - `contacts`: capacity of the compact list of active vertex contacts.
+    - `candidates`: capacity of the compact list of vertex slots that get the full edge test
+      (a vertex inside the other body's bounding box); ``None``: the same as `contacts`.
+      Read it through :attr:`candidate_capacity`.
     - `skin`: extra distance (m) added to the pair cutoff so the list stays valid while grains
       move; it is rebuilt once any grain has moved more than ``skin / 2``.
     """
@@ -81,25 +84,44 @@ class Capacity:
     cell: int = 8
     skin: float = 0.005
     contacts: int = 2048
+    candidates: int | None = None
 
     def __post_init__(self):
-        for name in ("pairs", "cell", "contacts"):
+        for name in ("pairs", "cell", "contacts", "candidates"):
             value = getattr(self, name)
+            if name == "candidates" and value is None:
+                continue
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"Capacity.{name} must be an integer >= 1; got {value!r}")
         if not (math.isfinite(self.skin) and self.skin > 0):
             raise ValueError(f"Capacity.skin must be a finite length > 0 (m); got {self.skin!r}")
 
+    @property
+    def candidate_capacity(self) -> int:
+        """Rows of the candidate-slot list: `candidates`, or `contacts` when that is None."""
+        return self.contacts if self.candidates is None else self.candidates
+
     def grown(
-        self, pairs_needed: int = 0, cell_needed: int = 0, contacts_needed: int = 0
+        self,
+        pairs_needed: int = 0,
+        cell_needed: int = 0,
+        contacts_needed: int = 0,
+        candidates_needed: int = 0,
     ) -> Capacity:
-        """A capacity at least 1.5x the one needed, for a retry after overflow."""
+        """A capacity at least 1.5x the one needed, for a retry after overflow. `candidates`
+        stays None (following `contacts`) while that is enough."""
         grow = lambda have, need, extra: have if need <= have else int(1.5 * need) + extra
+        contacts = grow(self.contacts, contacts_needed, 32)
+        candidates = self.candidates
+        have = contacts if candidates is None else candidates
+        if candidates_needed > have:
+            candidates = grow(have, candidates_needed, 32)
         return dataclasses.replace(
             self,
             pairs=grow(self.pairs, pairs_needed, 16),
             cell=grow(self.cell, cell_needed, 2),
-            contacts=grow(self.contacts, contacts_needed, 32),
+            contacts=contacts,
+            candidates=candidates,
         )
 
 

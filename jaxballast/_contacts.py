@@ -18,7 +18,13 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._broadphase import Pairs, cell_list_pairs
 from ._forces import ContactForces, contact_forces
-from ._narrowphase import pair_hits, to_world
+from ._narrowphase import (
+    WorldShapes,
+    bounding_boxes,
+    candidate_hits,
+    to_world,
+    vertex_candidates,
+)
 from ._scene import Scene
 
 __all__ = ["Flags", "ContactState", "init_contacts", "update_contacts", "all_pairs"]
@@ -27,8 +33,9 @@ __all__ = ["Flags", "ContactState", "init_contacts", "update_contacts", "all_pai
 class Flags(eqx.Module):
     """Diagnostics that travel with the state (failures as values inside jit).
 
-    `pairs_needed`, `cell_needed`, `contacts_needed`: the largest sizes seen (compare with the
-    capacities: larger means overflow); `max_ratio`: largest ``Delta / delta`` of any contact;
+    `pairs_needed`, `cell_needed`, `contacts_needed`, `candidates_needed`: the largest sizes
+    seen (compare with the capacities: larger means overflow); `max_ratio`: largest
+    ``Delta / delta`` of any contact;
     `deep`: the largest number of vertices in one step found inside another body but deeper
     than its zone (no force); `nonfinite`: a non-finite pose or velocity was produced;
     `rebuilds`: neighbour-list rebuilds so far.
@@ -37,6 +44,7 @@ class Flags(eqx.Module):
     pairs_needed: Int[Array, ""]
     cell_needed: Int[Array, ""]
     contacts_needed: Int[Array, ""]
+    candidates_needed: Int[Array, ""]
     max_ratio: Float[Array, ""]
     deep: Int[Array, ""]
     nonfinite: Bool[Array, ""]
@@ -45,7 +53,7 @@ class Flags(eqx.Module):
     @staticmethod
     def zeros(dtype) -> Flags:
         z = jnp.zeros((), jnp.int32)
-        return Flags(z, z, z, jnp.zeros((), dtype), z, jnp.zeros((), bool), z)
+        return Flags(z, z, z, z, jnp.zeros((), dtype), z, jnp.zeros((), bool), z)
 
 
 class ContactState(eqx.Module):
@@ -103,7 +111,9 @@ def _pair_keys(pairs: Pairs, n_grains: int) -> Int[Array, " P"]:
     return jnp.where(pairs.mask, key, jnp.iinfo(jnp.int32).max)
 
 
-def _remap(scene: Scene, cs: ContactState, new: Pairs) -> tuple[Float[Array, " s"], Int[Array, " s"]]:
+def _remap(
+    scene: Scene, cs: ContactState, new: Pairs
+) -> tuple[Float[Array, " s"], Int[Array, " s"]]:
     """Carry slot history from the old pair list to ``new`` (of any capacity) by matching
     sorted pair keys; grain-boundary slots keep their places."""
     width = 2 * scene.shapes.max_vertices
@@ -146,17 +156,41 @@ def all_pairs(scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState):
     bounds = jnp.tile(jnp.arange(g, g + nb), g)
     shapes = scene.shapes
     rho = shapes.rho[g:]
-    rot = jax.vmap(lambda phi: jnp.array([[jnp.cos(phi), -jnp.sin(phi)], [jnp.sin(phi), jnp.cos(phi)]]))
+    c, s = jnp.cos, jnp.sin
+    rot = jax.vmap(lambda phi: jnp.array([[c(phi), -s(phi)], [s(phi), c(phi)]]))
     pts = jnp.einsum("bij,bvj->bvi", rot(q_all[g:, 2]), rho) + q_all[g:, None, :2]
     valid = shapes.vmask[g:, :, None]
     lo = jnp.min(jnp.where(valid, pts, jnp.inf), axis=1)
     hi = jnp.max(jnp.where(valid, pts, -jnp.inf), axis=1)
-    c = q_all[grains, :2]
-    reach = (shapes.radius[grains] + scene.capacity.skin)[:, None]
-    b = bounds - g
-    near = jnp.all((c + reach >= lo[b]) & (c - reach <= hi[b]), axis=1)
+    c = q_all[:g, None, :2]  # (G, 1, 2), against (1, B, 2) boxes: rows grain-major
+    reach = (shapes.radius[:g] + scene.capacity.skin)[:, None, None]
+    near = jnp.all((c + reach >= lo[None]) & (c - reach <= hi[None]), axis=-1).reshape(-1)
     idx = jnp.concatenate([cs.pairs.idx, jnp.stack([grains, bounds], 1)])
     return idx, jnp.concatenate([cs.pairs.mask, near])
+
+
+def _candidates(scene: Scene, world: WorldShapes, cs: ContactState, mask) -> Bool[Array, "P 2 V"]:
+    """:func:`vertex_candidates` of the rows of :func:`all_pairs` (``mask`` its mask): the
+    grain-boundary rows by broadcasting every grain against every boundary, without gathers."""
+    g, nb = scene.n_grains, scene.n_boundaries
+    gg = vertex_candidates(world, cs.pairs.idx, cs.pairs.mask)
+    if nb == 0:
+        return gg
+    lo, hi = bounding_boxes(world)
+    p, valid = world.p, world.vmask
+
+    def in_box(x, lo, hi):
+        return (
+            (x[..., 0] >= lo[..., 0])
+            & (x[..., 0] <= hi[..., 0])
+            & ((x[..., 1] >= lo[..., 1]) & (x[..., 1] <= hi[..., 1]))
+        )
+
+    grain_in_bound = in_box(p[:g, None], lo[None, g:, None], hi[None, g:, None]) & valid[:g, None]
+    bound_in_grain = in_box(p[None, g:], lo[:g, None, None], hi[:g, None, None]) & valid[None, g:]
+    gb = jnp.stack([grain_in_bound, bound_in_grain], axis=2)  # (G, B, 2, V)
+    gb = gb.reshape(g * nb, 2, -1) & mask[cs.pairs.idx.shape[0] :, None, None]
+    return jnp.concatenate([gg, gb])
 
 
 def update_contacts(
@@ -168,24 +202,36 @@ def update_contacts(
 ) -> tuple[ContactForces, ContactState]:
     """Detect contacts at poses ``q_all`` and evaluate their forces.
 
+    Two compactions keep the cost near the number of contacts: the slots whose vertex lies in
+    the other body's bounding box (capacity ``capacity.candidate_capacity``) get the edge test
+    of the narrow phase, and the active ones among them form the contact list. Slots are
+    visited in increasing order, so the list is the one a test of every slot would give.
+
     Returns the compact :class:`ContactForces` (capacity ``capacity.contacts``) and the
     updated :class:`ContactState` (new stick history, flags).
     """
     g = scene.n_grains
     cs = _maybe_rebuild(scene, q_all[:g], cs)
     idx, mask = all_pairs(scene, q_all, cs)
-    hits = pair_hits(to_world(scene.shapes, q_all), idx, mask, scene.config)
-    active = hits.active.reshape(-1)
-    n_slots = active.shape[0]
-    cap = scene.capacity.contacts
-    (slot,) = jnp.nonzero(active, size=cap, fill_value=n_slots)
-    in_list = slot < n_slots
-    s = jnp.minimum(slot, n_slots - 1)
+    world = to_world(scene.shapes, q_all)
+    cand = _candidates(scene, world, cs, mask)
+    n_slots = cand.size
     nv = scene.shapes.max_vertices
-    pair, direction, vertex = s // (2 * nv), (s // nv) % 2, s % nv
+    cand_slot = _nonzero(cand, scene.capacity.candidate_capacity)
+    cand_in = cand_slot < n_slots
+    pair, direction, vertex = _split_slot(jnp.minimum(cand_slot, n_slots - 1), nv)
+    owner, other = idx[pair, direction], idx[pair, 1 - direction]
+    hits = candidate_hits(world, owner, other, vertex, cand_in, scene.config)
+    n_cand = cand_slot.shape[0]
+    row = _nonzero(hits.active, scene.capacity.contacts)
+    in_list = row < n_cand
+    r = jnp.minimum(row, n_cand - 1)
+    slot = jnp.where(in_list, cand_slot[r], n_slots)
+    s = jnp.minimum(slot, n_slots - 1)
+    pair, direction, vertex = _split_slot(s, nv)
     body_a = idx[pair, direction]
     body_b = idx[pair, 1 - direction]
-    edge = hits.edge.reshape(-1)[s]
+    edge = jnp.where(in_list, hits.edge[r], 0)
     same_edge = cs.edge[s] == edge
     xi = jnp.where(in_list & same_edge, cs.xi[s], 0.0)
     cf = contact_forces(
@@ -194,17 +240,55 @@ def update_contacts(
     )  # fmt: skip
     new_xi = jnp.zeros_like(cs.xi).at[slot].set(cf.xi, mode="drop")
     new_edge = jnp.full_like(cs.edge, -1).at[slot].set(edge, mode="drop")
-    flags = _contact_flags(cs.flags, hits, active)
+    flags = _contact_flags(cs.flags, hits, jnp.sum(cand))
     return cf, ContactState(cs.pairs, cs.q_ref, new_xi, new_edge, flags)
 
 
-def _contact_flags(flags: Flags, hits, active) -> Flags:
+_BITS_PER_ROW = 24
+
+
+def _nonzero(flags: Bool[Array, "..."], size: int) -> Int[Array, " size"]:
+    """``jnp.nonzero(flags.reshape(-1), size=size, fill_value=flags.size)[0]``: the flat
+    indices of the first ``size`` True entries in increasing order, padded with ``flags.size``.
+
+    Several times faster on CPU than ``jnp.nonzero``, whose cumulative sum and scatter run
+    over every entry: the entries are packed ``W`` to a row as the bits of one int32, the
+    rows' popcounts get a cumulative sum, and each output binary-searches its row and picks
+    its bit there.
+    """
+    n, width = flags.size, _BITS_PER_ROW
+    if n == 0:
+        return jnp.full(size, n, jnp.int32)
+    rows = -(-n // width)
+    flat = jnp.pad(flags.reshape(-1), (0, rows * width - n)).reshape(rows, width)
+    bits = jnp.sum(flat.astype(jnp.int32) << jnp.arange(width, dtype=jnp.int32), axis=1)
+    per_row = jax.lax.population_count(bits)
+    upto = jnp.cumsum(per_row)
+    k = jnp.arange(1, size + 1, dtype=jnp.int32)
+    row = jnp.searchsorted(upto, k, side="left").astype(jnp.int32)
+    r = jnp.minimum(row, rows - 1)
+    need = k - (upto[r] - per_row[r])
+    b = bits[r]
+    below = lambda c: jax.lax.population_count(b & ((2 << c) - 1)) < need  # bits 0..c too few
+    col = sum(below(c).astype(jnp.int32) for c in range(width))
+    return jnp.where(row < rows, r * width + col, n).astype(jnp.int32)
+
+
+def _split_slot(s, nv: int):
+    """``(pair, direction, vertex)`` of flat slots ``s = (pair * 2 + direction) * V + vertex``."""
+    return s // (2 * nv), (s // nv) % 2, s % nv
+
+
+def _contact_flags(flags: Flags, hits, n_candidates) -> Flags:
+    """Sizes and depths seen at this step; ``hits`` are those of the candidate slots (every
+    other slot is inactive, not deep, ratio 0)."""
     return eqx.tree_at(
-        lambda f: (f.contacts_needed, f.max_ratio, f.deep),
+        lambda f: (f.contacts_needed, f.candidates_needed, f.max_ratio, f.deep),
         flags,
         (
-            jnp.maximum(flags.contacts_needed, jnp.sum(active).astype(jnp.int32)),
-            jnp.maximum(flags.max_ratio, jnp.max(hits.ratio)),
+            jnp.maximum(flags.contacts_needed, jnp.sum(hits.active).astype(jnp.int32)),
+            jnp.maximum(flags.candidates_needed, n_candidates.astype(jnp.int32)),
+            jnp.maximum(flags.max_ratio, jnp.max(hits.ratio, initial=0.0)),
             jnp.maximum(flags.deep, jnp.sum(hits.deep).astype(jnp.int32)),
         ),
     )
@@ -227,4 +311,5 @@ def overflowed(scene: Scene, flags: Flags) -> Bool[Array, ""]:
         (flags.pairs_needed > cap.pairs)
         | (flags.cell_needed > cap.cell)
         | (flags.contacts_needed > cap.contacts)
+        | (flags.candidates_needed > cap.candidate_capacity)
     )

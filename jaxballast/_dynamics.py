@@ -7,6 +7,7 @@ Per grain ``q = (x, y, phi)``, ``M = diag(m, m, J)``; boundaries follow their pr
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -37,7 +38,8 @@ class Status:
 def boundary_state(scene: Scene, t) -> tuple[Float[Array, "B 3"], Float[Array, "B 3"]]:
     """Poses and velocities of the boundary bodies at time ``t``."""
     if scene.config.moving_boundaries:
-        return scene.motion(t)
+        with jax.named_scope("moving_boundaries"):
+            return scene.motion(t)
     return scene.motion.at_rest()
 
 
@@ -58,7 +60,8 @@ def loads(
     g = scene.n_grains
     grain = total[:g]
     if scene.config.gravity:
-        grain = grain.at[:, 1].add(-scene.shapes.mass[:g] * scene.params.g)
+        with jax.named_scope("gravity"):
+            grain = grain.at[:, 1].add(-scene.shapes.mass[:g] * scene.params.g)
     return grain, cf, cs, total[g:]
 
 

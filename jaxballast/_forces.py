@@ -67,11 +67,12 @@ def normal_force(delta, ddelta, m_star, params: Params, config: PhysicsConfig):
     c = m_star * params.k_c**2
     lam = c * delta
     if config.damping:
-        mu = 2.0 * params.beta * jnp.sqrt(c * m_star)
-        damp = mu * ddelta
-        if config.onset_ramp:
-            damp = damp * jnp.minimum(1.0, delta / params.ramp)
-        lam = lam + damp
+        with jax.named_scope("damping"):
+            mu = 2.0 * params.beta * jnp.sqrt(c * m_star)
+            damp = mu * ddelta
+            if config.onset_ramp:
+                damp = damp * jnp.minimum(1.0, delta / params.ramp)
+            lam = lam + damp
     if config.clip_tension:
         lam = jnp.maximum(lam, 0.0)
     return lam
@@ -91,7 +92,8 @@ def friction_force(lam, v_t, xi, m_star, h, params: Params, config: PhysicsConfi
     xi_trial = xi + v_t * h
     trial = -k_t * xi_trial
     if config.damping:
-        trial = trial - 2.0 * params.beta * jnp.sqrt(k_t * m_star) * v_t
+        with jax.named_scope("damping"):
+            trial = trial - 2.0 * params.beta * jnp.sqrt(k_t * m_star) * v_t
     stick = jnp.abs(trial) <= cap
     f_t = jnp.where(stick, trial, cap * jnp.sign(trial))
     return f_t, jnp.where(stick, xi_trial, -f_t / k_t)
@@ -152,11 +154,12 @@ def contact_forces(
     stick = jnp.zeros_like(mask)
     new_xi = jnp.zeros_like(xi)
     if config.friction != "none":
-        f_t, new_xi = friction_force(lam, v_t, xi, m_star, h, params, config)
-        f_t = jnp.where(mask, f_t, 0.0)
-        new_xi = jnp.where(mask, new_xi, 0.0)
-        stick = mask & (jnp.abs(f_t) < params.friction * lam)
-        force = force + f_t[:, None] * t
+        with jax.named_scope("friction"):
+            f_t, new_xi = friction_force(lam, v_t, xi, m_star, h, params, config)
+            f_t = jnp.where(mask, f_t, 0.0)
+            new_xi = jnp.where(mask, new_xi, 0.0)
+            stick = mask & (jnp.abs(f_t) < params.friction * lam)
+            force = force + f_t[:, None] * t
     return ContactForces(
         body_a, body_b, mask, point, n, jnp.where(mask, delta, 0.0), lam, f_t, force, new_xi, stick
     )

@@ -3,8 +3,10 @@ r"""Sensitivity-zone narrow phase: which vertex of one polygon is inside the oth
 For a vertex ``x`` of body A and edge ``k`` of body B (world frame, ``d = x - p_k``):
 
 - depth ``d^e_k = nu_k . d`` with ``nu_k = perp(e_k)`` the inward normal;
-- start bound ``b_k x d >= 0`` at a convex vertex k (the bisector), ``e_k . d >= 0`` at a reflex one;
-- end bound ``(x - p_{k+1}) x b_{k+1} >= 0`` at a convex vertex k+1, ``e_k . d <= l_k`` at a reflex one;
+- start bound ``b_k x d >= 0`` at a convex vertex k (the bisector), ``e_k . d >= 0`` at a
+  reflex one;
+- end bound ``(x - p_{k+1}) x b_{k+1} >= 0`` at a convex vertex k+1, ``e_k . d <= l_k`` at a
+  reflex one;
 - zone ``0 <= d^e_k <= delta_k`` and both bounds (numerics.md §3.1, with the OCR fixes);
 - optional entry test: A's outer bisector at ``x`` points into B through edge k
   (``nu_k . b^A > 0``) and crosses the edge inside ``0 <= t <= l_k``.
@@ -15,6 +17,11 @@ the shallowest wins (ties: the first edge), so a vertex on a
 bisector is never counted twice. The ``"convex"`` variant takes a vertex as inside when every
 edge depth is ``>= 0`` and reports the smallest (no zone cap). Everything is vmapped over
 pairs, both directions and all vertices; an ordered pair (A, B) costs one ``(V, V)`` table.
+
+The stepping path does not test every slot: :func:`vertex_candidates` keeps the vertices that
+lie in the other body's (slightly grown) bounding box, the only ones that can be inside it, and
+:func:`candidate_hits` runs the same per-vertex test (:func:`_vertex_hit`) on that compact list
+only, giving those slots the numbers :func:`pair_hits` would (all other slots are zero).
 
 Reference: the seed paper's method; corrections in numerics.md §3.
 """
@@ -29,7 +36,10 @@ from jaxtyping import Array, Bool, Float, Int
 from ._config import PhysicsConfig
 from ._geometry import Shapes, rotation
 
-__all__ = ["WorldShapes", "to_world", "VertexHits", "vertex_hits", "pair_hits"]
+__all__ = [
+    "WorldShapes", "to_world", "VertexHits", "vertex_hits", "pair_hits", "bounding_boxes",
+    "vertex_candidates", "candidate_hits",
+]  # fmt: skip
 
 
 class WorldShapes(eqx.Module):
@@ -115,36 +125,39 @@ def vertex_hits(wa: WorldShapes, wb: WorldShapes, config: PhysicsConfig) -> Vert
 
     Returns a :class:`VertexHits` of shape ``(V,)``.
     """
-    x = wa.p[:, None, :]  # (V, 1, 2) vertices of A
-    d = x - wb.p[None, :, :]  # (V, V, 2) from each edge start of B
-    depth = _dot(wb.nu[None], d)
-    valid = wa.vmask[:, None] & wb.vmask[None, :]
+    one = lambda x, b_a, valid_a: _vertex_hit(x, b_a, valid_a, wb, config)
+    return jax.vmap(one)(wa.p, wa.b, wa.vmask)
+
+
+def _vertex_hit(x, b_a, valid_a, wb: WorldShapes, config: PhysicsConfig) -> VertexHits:
+    """One vertex ``x (2,)`` of A, with its outer bisector ``b_a (2,)`` and validity, against
+    the ``V`` edges of B (tables ``(V, ...)``). Returns a :class:`VertexHits` of scalars."""
+    d = x[None, :] - wb.p  # (V, 2) from each edge start of B
+    depth = _dot(wb.nu, d)
+    valid = valid_a & wb.vmask
     if config.narrow_phase == "convex":
-        inside = jnp.all(jnp.where(wb.vmask[None, :], depth >= 0.0, True), axis=1)
+        inside = jnp.all(jnp.where(wb.vmask, depth >= 0.0, True))
         masked = jnp.where(valid, depth, jnp.inf)
-        edge = jnp.argmin(masked, axis=1)
-        delta = jnp.take_along_axis(masked, edge[:, None], axis=1)[:, 0]
-        active = inside & wa.vmask
-        delta = jnp.where(active, delta, 0.0)
-        ratio = jnp.zeros_like(delta)
+        edge = jnp.argmin(masked)
+        active = inside & valid_a
+        delta = jnp.where(active, masked[edge], 0.0)
         edge = jnp.where(active, edge, 0).astype(jnp.int32)
-        return VertexHits(active, edge, delta, ratio, jnp.zeros_like(active))
-    t = _dot(wb.e[None], d)
-    length = wb.length[None, :]
-    start_ok = jnp.where(wb.convex[None], _cross(wb.b[None], d) >= 0.0, t >= 0.0)
-    d_end = d - length[..., None] * wb.e[None]
-    end_ok = jnp.where(wb.convex_next[None], _cross(d_end, wb.b_next[None]) >= 0.0, t <= length)
-    inside = _inside(wa.p, wb.p, wb.e, wb.length, wb.vmask)
-    in_zone = valid & (depth >= 0.0) & (depth <= wb.depth[None]) & start_ok & end_ok
-    zone = in_zone & inside[:, None]
+        return VertexHits(active, edge, delta, jnp.zeros_like(delta), jnp.zeros_like(active))
+    t = _dot(wb.e, d)
+    start_ok = jnp.where(wb.convex, _cross(wb.b, d) >= 0.0, t >= 0.0)
+    d_end = d - wb.length[:, None] * wb.e
+    end_ok = jnp.where(wb.convex_next, _cross(d_end, wb.b_next) >= 0.0, t <= wb.length)
+    inside = _inside(x[None, :], wb.p, wb.e, wb.length, wb.vmask)[0]
+    in_zone = valid & (depth >= 0.0) & (depth <= wb.depth) & start_ok & end_ok
+    zone = in_zone & inside
     if config.entry_test:
-        zone = zone & _entry_ok(wa.b[:, None, :], wb.e[None], wb.nu[None], d, length)
+        zone = zone & _entry_ok(b_a[None, :], wb.e, wb.nu, d, wb.length)
     masked = jnp.where(zone, depth, jnp.inf)
-    edge = jnp.argmin(masked, axis=1)
-    active = jnp.any(zone, axis=1)
-    delta = jnp.where(active, jnp.take_along_axis(masked, edge[:, None], axis=1)[:, 0], 0.0)
+    edge = jnp.argmin(masked)
+    active = jnp.any(zone)
+    delta = jnp.where(active, masked[edge], 0.0)
     ratio = jnp.where(active, delta / jnp.maximum(wb.depth[edge], 1e-300), 0.0)
-    deep = wa.vmask & ~jnp.any(in_zone, axis=1) & inside
+    deep = valid_a & ~jnp.any(in_zone) & inside
     return VertexHits(active, jnp.where(active, edge, 0).astype(jnp.int32), delta, ratio, deep)
 
 
@@ -176,8 +189,107 @@ def pair_hits(
     keep = mask[:, None, None]
     return VertexHits(
         active=hits.active & keep,
-        edge=hits.edge,
+        edge=jnp.where(keep, hits.edge, 0),
         depth=jnp.where(keep, hits.depth, 0.0),
         ratio=jnp.where(keep, hits.ratio, 0.0),
         deep=hits.deep & keep,
     )
+
+
+# --- the compacted path: only vertices that can be inside the other body get the edge test ---
+
+# A vertex outside the world box of a body, grown by this fraction of the box's extent, cannot
+# be inside it (nor in the kernel the "convex" test accepts), whatever the rounding.
+_BOX_MARGIN = 1e-3
+
+
+def bounding_boxes(world: WorldShapes) -> tuple[Float[Array, "bodies 2"], Float[Array, "bodies 2"]]:
+    """World axis-aligned box ``(lo, hi)`` (m) of every body's valid vertices, grown by
+    ``_BOX_MARGIN`` of its larger side."""
+    valid = world.vmask[..., None]
+    lo = jnp.min(jnp.where(valid, world.p, jnp.inf), axis=1)
+    hi = jnp.max(jnp.where(valid, world.p, -jnp.inf), axis=1)
+    grow = _BOX_MARGIN * jnp.max(hi - lo, axis=1, keepdims=True)
+    return lo - grow, hi + grow
+
+
+def vertex_candidates(
+    world: WorldShapes, idx: Int[Array, "P 2"], mask: Bool[Array, " P"]
+) -> Bool[Array, "P 2 V"]:
+    """Slots of :func:`pair_hits` that can be active or deep: valid vertices of ``idx[p, d]``
+    inside the grown box of ``idx[p, 1 - d]`` (rows with ``mask`` False: none). Every other
+    slot of :func:`pair_hits` is all zeros."""
+    lo, hi = bounding_boxes(world)
+    x, y = world.p[..., 0], world.p[..., 1]
+    other = idx[:, ::-1]
+
+    def inside(axis_values, axis):
+        v = axis_values[idx]  # (P, 2, V)
+        return (v >= lo[other, axis][..., None]) & (v <= hi[other, axis][..., None])
+
+    return inside(x, 0) & inside(y, 1) & world.vmask[idx] & mask[:, None, None]
+
+
+def candidate_hits(
+    world: WorldShapes,
+    owner: Int[Array, " K"],
+    other: Int[Array, " K"],
+    vertex: Int[Array, " K"],
+    valid: Bool[Array, " K"],
+    config: PhysicsConfig,
+) -> VertexHits:
+    """Vertex ``vertex[k]`` of body ``owner[k]`` against the edges of body ``other[k]``, for a
+    compact list of candidate slots: the same numbers :func:`pair_hits` gives those slots.
+
+    Returns :class:`VertexHits` of shape ``(K,)``; rows with ``valid`` False are inactive."""
+    table = _edge_table(world)
+
+    def block(args):
+        owner, other, vertex, valid = args
+        x, b_a = world.p[owner, vertex], world.b[owner, vertex]
+        valid_a = world.vmask[owner, vertex] & valid
+        one = lambda x, b_a, ok, rows: _vertex_hit(x, b_a, ok, _from_table(rows), config)
+        return jax.vmap(one)(x, b_a, valid_a, table[other])  # one gather of (k, V, 15) rows
+
+    hits = _in_blocks(block, (owner, other, vertex, valid))
+    return VertexHits(
+        active=hits.active & valid,
+        edge=jnp.where(valid, hits.edge, 0),
+        depth=jnp.where(valid, hits.depth, 0.0),
+        ratio=jnp.where(valid, hits.ratio, 0.0),
+        deep=hits.deep & valid,
+    )
+
+
+def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 15"]:
+    """The edge tables of every body side by side (the booleans as 0/1), so a candidate
+    gathers its other body with one row gather instead of ten."""
+    flag = lambda a: a.astype(world.p.dtype)[..., None]
+    scalar = lambda a: a[..., None]
+    parts = (world.p, world.e, world.nu, world.b, world.b_next)
+    extra = (scalar(world.length), scalar(world.depth))
+    flags = (flag(world.convex), flag(world.convex_next), flag(world.vmask))
+    return jnp.concatenate(parts + extra + flags, axis=-1)
+
+
+def _from_table(rows: Float[Array, "V 15"]) -> WorldShapes:
+    """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows."""
+    return WorldShapes(
+        p=rows[:, 0:2], e=rows[:, 2:4], nu=rows[:, 4:6], b=rows[:, 6:8], b_next=rows[:, 8:10],
+        length=rows[:, 10], depth=rows[:, 11], convex=rows[:, 12] > 0.5,
+        convex_next=rows[:, 13] > 0.5, vmask=rows[:, 14] > 0.5,
+    )  # fmt: skip
+
+
+# Candidates per block of :func:`candidate_hits`: the block's tables stay in cache (one pass
+# over all K at once is several times slower per candidate once K reaches ~10^4 on CPU).
+_BLOCK = 2048
+
+
+def _in_blocks(fn, args):
+    """``fn`` over the leading axis of ``args`` in blocks of ``_BLOCK`` rows (``lax.map``)."""
+    k = args[0].shape[0]
+    if k <= _BLOCK:
+        return fn(args)
+    parts = [fn(tuple(a[i : i + _BLOCK] for a in args)) for i in range(0, k, _BLOCK)]
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)

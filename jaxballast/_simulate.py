@@ -121,7 +121,7 @@ def solve(
     dt = jnp.asarray(dt, state.q.dtype)
     t0 = state.t
     t1 = t0 + n_steps * dt
-    ts = t0 + dt * jnp.round(jnp.linspace(1, n_steps, n_saves)) if n_saves else None
+    ts = t0 + dt * _save_steps(n_steps, n_saves) if n_saves else None
     subs = [diffrax.SubSaveAt(t1=True)] + ([diffrax.SubSaveAt(ts=ts)] if n_saves else [])
     saveat = diffrax.SaveAt(subs=subs, solver_state=True)
     meter = diffrax.TqdmProgressMeter(max(1, n_steps // 100)) if progress else None
@@ -160,6 +160,12 @@ def solve(
     )
 
 
+def _save_steps(n_steps: int, n_saves: int) -> np.ndarray:
+    """Step counts ``round(n_steps (i + 1) / n_saves)``, ``i < n_saves``, of the evenly spaced
+    snapshots ``(n_saves,)``: the last one is the end of the run."""
+    return np.round(n_steps * np.arange(1, n_saves + 1) / n_saves)
+
+
 class Run(eqx.Module):
     """A checked run: the :class:`Scene` it used (capacities may have grown), the
     :class:`Solution`, and the number of retries after buffer overflow."""
@@ -195,14 +201,18 @@ def simulate(
     Buffer overflow (pairs, cells, contacts) grows the capacity and redoes the run; a
     non-finite state raises :class:`SimulationError`; penetrations beyond ``warn_depth`` of a
     zone depth, or deeper than the zone, are reported with a warning. Arguments are checked
-    before any work starts.
+    before any work starts; with the explicit solver a step above ``2 / k_c`` (unstable for
+    every contact) raises :class:`SimulationError` then too.
     """
     _check_run_args(duration, dt, n_saves, max_retries)
+    if solver is None or isinstance(solver, SemiImplicitEuler):
+        _check_step(scene, dt)
     n_steps = max(1, int(round(duration / dt)))
     for retry in range(max_retries + 1):
+        # dt as an array, so that a new step size does not recompile ``solve``
         sol = solve(
-            scene, state, n_steps, dt, n_saves=n_saves, settle=settle, solver=solver,
-            progress=progress,
+            scene, state, n_steps, jnp.asarray(dt, state.q.dtype), n_saves=n_saves,
+            settle=settle, solver=solver, progress=progress,
         )  # fmt: skip
         status = int(sol.status)
         if status & Status.OVERFLOW:
@@ -211,7 +221,7 @@ def simulate(
         if status & Status.NONFINITE:
             raise SimulationError(
                 "the state became non-finite (NaN or inf); the step dt="
-                f"{dt:g} s is probably above the stable step {float(stable_step(scene.params)):g} s"
+                f"{dt:g} s is probably above the stable step {_proposed_step(scene):g} s"
             )
         _report_depth(sol.final.contacts.flags, warn_depth)
         return Run(scene, sol, retry)
@@ -230,11 +240,28 @@ def _check_run_args(duration, dt, n_saves, max_retries):
         raise ValueError(f"max_retries must be an integer >= 0; got {max_retries!r}")
 
 
+def _proposed_step(scene: Scene) -> float:
+    return float(stable_step(scene.params, scene.shapes, scene.n_grains))
+
+
+def _check_step(scene: Scene, dt: float):
+    """Refuse an explicit step above ``2 / k_c``: every contact is unstable there (its
+    frequency is at least ``k_c``), and an unstable contact ejects grains or lets them pass
+    through each other rather than producing a non-finite state."""
+    limit = 2.0 / float(np.max(scene.params.k_c))
+    if dt > limit:
+        raise SimulationError(
+            f"the step dt={dt:g} s is above 2/k_c = {limit:g} s, where every contact is "
+            f"unstable; the stable step is about {_proposed_step(scene):g} s (stable_step)"
+        )
+
+
 def _grow(scene: Scene, state: State, flags: Flags) -> tuple[Scene, State]:
     cap = scene.capacity.grown(
         pairs_needed=int(np.max(flags.pairs_needed)),
         cell_needed=int(np.max(flags.cell_needed)),
         contacts_needed=int(np.max(flags.contacts_needed)),
+        candidates_needed=int(np.max(flags.candidates_needed)),
     )
     bigger = scene.with_capacity(cap)
     contacts = eqx.filter_jit(resize_contacts)(bigger, state.contacts)

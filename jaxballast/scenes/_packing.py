@@ -14,13 +14,14 @@ import math
 import jax
 import numpy as np
 
+from .._boundaries import box_polygons
 from .._config import Params, PhysicsConfig
 from .._geometry import world_vertices
 from .._scene import Scene, default_capacity, make_scene
 from .._simulate import State, initial_state, simulate, stable_step
 from ._fill import FillSpec, fill, fill_scene
 
-__all__ = ["grain_polygons", "tile_bed", "settled_packing"]
+__all__ = ["grain_polygons", "tile_bed", "filled_bed", "settled_packing"]
 
 
 def grain_polygons(scene: Scene, q) -> list[np.ndarray]:
@@ -56,40 +57,45 @@ def tile_bed(
     return out[:n_grains], nx * pitch_x, ny * pitch_y
 
 
+def filled_bed(
+    base: int = 250,
+    *,
+    seed: int = 0,
+    fill_time: float = 1.0,
+    params: Params | None = None,
+    config: PhysicsConfig | None = None,
+) -> tuple[list[np.ndarray], float, Scene]:
+    """A real fill of ``base`` grains (:func:`~jaxballast.scenes.fill`, at most ``fill_time``
+    s). Returns ``(polygons, width, scene)``: the settled world polygons (m), the inner box
+    width (m) and the fill scene (its parameters, configuration and skin)."""
+    scene0, state0, box0 = fill_scene(FillSpec(n_grains=base, seed=seed), params, config)
+    bed = fill(scene0, state0, t_max=fill_time, n_saves=0)
+    return grain_polygons(bed.scene, bed.final.q), box0[2], bed.scene
+
+
 def settled_packing(
     n_grains: int,
     *,
-    base: int = 250,
-    seed: int = 0,
-    fill_time: float = 1.0,
+    bed: tuple[list[np.ndarray], float, Scene] | None = None,
     relax_time: float = 0.1,
-    params: Params | None = None,
-    config: PhysicsConfig | None = None,
 ) -> tuple[Scene, State, tuple[float, float, float, float]]:
     """A dense bed of ``n_grains`` grains in a box, with contacts, nearly at rest.
 
-    ``base`` grains are filled into a box (:func:`~jaxballast.scenes.fill`, at most
-    ``fill_time`` s), the settled bed is tiled by :func:`tile_bed` into a box wide enough for
-    ``n_grains`` and relaxed for ``relax_time`` s under gravity (the state keeps the velocities
+    The settled ``bed`` (default :func:`filled_bed` ``()``: 250 grains) is tiled by
+    :func:`tile_bed` into a box wide enough for ``n_grains`` and relaxed for ``relax_time`` s
+    under gravity with the bed's parameters and configuration (the state keeps the velocities
     of the relaxation: "settled" means a dense bed with its contact network, not exactly
-    static). Deterministic for a given ``seed``.
+    static). Deterministic.
 
     **Returns:** ``(scene, state, box)`` with ``box = (x0, y0, x1, y1)`` the inner box (m).
     """
-    scene0, state0, box0 = fill_scene(FillSpec(n_grains=base, seed=seed), params, config)
-    bed = fill(scene0, state0, t_max=fill_time, n_saves=0)
-    polygons = grain_polygons(bed.scene, bed.final.q)
-    gap = 0.02 * box0[2] / math.sqrt(base)
-    tiled, width, height = tile_bed(polygons, box0[2], n_grains, gap)
-    from .._boundaries import box_polygons
-
-    thickness = 0.05 * width
-    walls = box_polygons(width, 1.5 * height, thickness=thickness)
-    skin = bed.scene.capacity.skin
+    polygons, width0, scene0 = filled_bed() if bed is None else bed
+    gap = 0.02 * width0 / math.sqrt(len(polygons))
+    tiled, width, height = tile_bed(polygons, width0, n_grains, gap)
+    walls = box_polygons(width, 1.5 * height, thickness=0.05 * width)
     scene, q0 = make_scene(
-        tiled, walls, params=scene0.params if params is None else params,
-        config=scene0.config if config is None else config,
-        capacity=default_capacity(len(tiled), skin=skin),
+        tiled, walls, params=scene0.params, config=scene0.config,
+        capacity=default_capacity(len(tiled), skin=scene0.capacity.skin),
     )  # fmt: skip
     dt = float(stable_step(scene.params, scene.shapes, scene.n_grains))
     run = simulate(scene, initial_state(scene, q0), relax_time, dt)

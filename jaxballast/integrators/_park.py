@@ -1,0 +1,509 @@
+r"""Park's implicit method (fixed step) with a block-diagonal Newton iteration.
+
+Park (1975) averages BDF2 and BDF3 and applies the formula to both the poses and the
+velocities (numerics.md §1.1):
+
+.. math::  v_{n+1} = \frac{10 q_{n+1} - 15 q_n + 6 q_{n-1} - q_{n-2}}{6h},\qquad
+           a_{n+1} = \frac{10 v_{n+1} - 15 v_n + 6 v_{n-1} - v_{n-2}}{6h}
+
+With the history terms ``hq = -(15 q_n - 6 q_{n-1} + q_{n-2}) / (6h)`` (and ``hv`` alike),
+``a1 = 5/3`` and ``a0 = 25/9``: ``v(q) = (a1/h) q + hq``, ``a(q) = (a0/h^2) q + (a1/h) hq + hv``,
+and every step solves
+
+.. math::  R(q) = M a(q) - F(q, v(q), t_{n+1}) = 0
+
+for the ``3 N`` grain coordinates. Order 2, A-stable, with a little numerical damping of the
+fast (contact) modes.
+
+- **Topology frozen per step** at the predictor ``q^P = 3 q_n - 3 q_{n-1} + q_{n-2}``: the
+  compact contact list (pairs, vertex to edge assignment, friction history ``xi_n``) is
+  detected once; iterations update the depth, its rate, which contacts act (with clipped
+  tension a listed contact acts while ``max(0, c Delta + mu dDelta) > 0``, a continuous
+  law; with ``depth_mask`` or unclipped tension only while ``Delta > 0``) and the stick/slip
+  return map. The new ``xi`` is stored in the
+  contact slots after the iteration, as :func:`update_contacts` does.
+- **Newton** ``q <- q - G^{-1} R`` with the full residual and, by `jacobian`: ``"block"``
+  per-body ``3 x 3`` blocks ``G_i = M_i a0/h^2 - (a1/h) C_ii - K_ii`` (``K_ii``, ``C_ii`` the
+  derivatives of the contact loads on body i with respect to its own ``q_i`` and ``qdot_i``,
+  cross terms dropped: block-Jacobi, linear convergence); ``"none"`` ``G = M a0/h^2``
+  (fixed point); ``"dense"`` the full ``3N x 3N`` Jacobian (small N only). The fixed point
+  is the exact Park solution whatever ``G`` is; ``G`` is stop-gradiented.
+- **Stop test** (Hairer and Wanner, numerics.md §1.3): ``theta_k = |dq_k| / |dq_{k-1}|``;
+  converged when ``eta_k |dq_k| <= kappa`` with ``eta_k = theta_k / (1 - theta_k)``, at the
+  first iteration when ``|dq_0| <= kappa`` (no rate is carried over from the last step: a
+  contact that opens or closes changes it), or when ``|dq_k| <= 1e-3 kappa`` (round-off).
+  The norm is the max over grains of ``|dq| / (atol + rtol |q|)``, the angle measured as arc
+  length at the circumradius (m). When ``theta_k > 0.9`` the iteration takes half the step
+  instead (the contact and stick/slip switches make it cycle between two iterates with
+  ``theta = 1``, and the half step lands between them) and goes on. Failure: ``max_iters``
+  iterations without convergence. In this fixed-step version a failed step is accepted,
+  counted and flagged with :data:`NEWTON`; the adaptive version will reject it instead.
+- **Start:** a Taylor history at ``t0`` with ``a_0 = M^{-1} F(q_0, v_0)``:
+  ``q_{-j} = q_0 - j h v_0 + (j h)^2 a_0 / 2``, ``v_{-j} = v_0 - j h a_0`` (numerics.md §1.2).
+
+Reference: K. C. Park, "An improved stiffly stable method for direct integration of
+nonlinear structural dynamic equations", J. Appl. Mech. 42 (1975) 464-470.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar, Literal
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .._contacts import ContactState, _maybe_rebuild, all_pairs, init_contacts, update_contacts
+from .._dynamics import Kin, Status, accelerations, all_bodies, loads
+from .._forces import ContactForces, _depth, body_loads, contact_forces
+from .._scene import Scene
+from ._explicit import status_code
+
+__all__ = [
+    "NEWTON", "Park", "ParkState", "FrozenContacts", "freeze_contacts", "frozen_forces",
+    "park_residual", "park_state", "park_solve",
+]
+
+NEWTON = 4
+"""Status bit: a Newton iteration of a step did not converge (the step was accepted)."""
+
+A1 = 5.0 / 3.0
+A0 = 25.0 / 9.0
+_THETA_MAX = 0.9  # above: the iteration is too slow or cycling; take a half step
+_FLOOR = 1e-3  # increments below this fraction of kappa count as converged (round-off)
+JacobianKind = Literal["block", "none", "dense"]
+
+
+class ParkState(eqx.Module):
+    """Solver state of :class:`Park`.
+
+    `contacts`: the :class:`ContactState`; `q1`, `q2`, `v1`, `v2` ``(grains, 3)`` the history
+    ``q_{n-1}``, ``q_{n-2}``, ``v_{n-1}``, ``v_{n-2}`` (poses m, m, rad; velocities m/s, rad/s);
+    `h` the step (s) the history is spaced at; `iters` Newton iterations of the last step;
+    `total_iters` all
+    iterations so far; `failed` steps whose iteration did not converge.
+    """
+
+    contacts: ContactState
+    q1: Float[Array, "grains 3"]
+    q2: Float[Array, "grains 3"]
+    v1: Float[Array, "grains 3"]
+    v2: Float[Array, "grains 3"]
+    h: Float[Array, ""]
+    iters: Int[Array, ""]
+    total_iters: Int[Array, ""]
+    failed: Int[Array, ""]
+
+    @property
+    def flags(self):
+        """The contact :class:`Flags` (so code reading ``state.contacts.flags`` works)."""
+        return self.contacts.flags
+
+
+class FrozenContacts(eqx.Module):
+    """A compact contact list fixed for one step (capacity ``C``).
+
+    `body_a` vertex owner, `body_b` edge owner, `vertex`, `edge` ``(C,)`` indices; `listed`
+    ``(C,)`` whether the entry holds a contact found at the predictor; `slot` ``(C,)`` its flat
+    slot in the :class:`ContactState` (``n_slots`` for empty entries); `xi` ``(C,)`` the stick
+    displacement ``xi_n`` (m) carried into the step; `depth_mask` (static) whether a listed
+    contact acts only while ``Delta > 0``.
+    """
+
+    body_a: Int[Array, " C"]
+    body_b: Int[Array, " C"]
+    vertex: Int[Array, " C"]
+    edge: Int[Array, " C"]
+    listed: Bool[Array, " C"]
+    slot: Int[Array, " C"]
+    xi: Float[Array, " C"]
+    depth_mask: bool = eqx.field(static=True, default=False)
+
+
+# --- the frozen contact list ---------------------------------------------------------------
+
+
+def freeze_contacts(
+    scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState, depth_mask: bool = False
+) -> tuple[FrozenContacts, ContactState]:
+    """Detect the contacts at body poses ``q_all`` (rebuilding the neighbour list when due)
+    and return the compact list with its friction history ``xi_n``, without evaluating forces.
+
+    The detection is that of :func:`update_contacts` (its forces are unused and compiled
+    away): a slot is listed when it is given an edge. The returned state has the updated pair
+    list and flags and the old slot history (written by :func:`_store_history`)."""
+    cs = _maybe_rebuild(scene, q_all[: scene.n_grains], cs)
+    zero = jnp.zeros((), q_all.dtype)
+    _, found = update_contacts(scene, q_all, jnp.zeros_like(q_all), cs, zero)
+    n_slots = found.edge.shape[0]
+    (slot,) = jnp.nonzero(found.edge >= 0, size=scene.capacity.contacts, fill_value=n_slots)
+    listed = slot < n_slots
+    s = jnp.minimum(slot, n_slots - 1)
+    nv = scene.shapes.max_vertices
+    pair, direction, vertex = s // (2 * nv), (s // nv) % 2, s % nv
+    idx, _ = all_pairs(scene, q_all, cs)
+    edge = jnp.where(listed, found.edge[s], 0)
+    xi = jnp.where(listed & (cs.edge[s] == edge), cs.xi[s], 0.0)
+    body_a, body_b = idx[pair, direction], idx[pair, 1 - direction]
+    frozen = FrozenContacts(body_a, body_b, vertex, edge, listed, slot, xi, depth_mask)
+    return frozen, ContactState(cs.pairs, cs.q_ref, cs.xi, cs.edge, found.flags)
+
+
+def _store_history(cs: ContactState, fc: FrozenContacts, cf: ContactForces) -> ContactState:
+    """Write the new stick displacements and edges back to their slots (others are reset)."""
+    xi = jnp.zeros_like(cs.xi).at[fc.slot].set(cf.xi, mode="drop")
+    edge = jnp.full_like(cs.edge, -1).at[fc.slot].set(jnp.where(cf.mask, fc.edge, -1), mode="drop")
+    return ContactState(cs.pairs, cs.q_ref, xi, edge, cs.flags)
+
+
+def _depths(scene: Scene, fc: FrozenContacts, q_all) -> Float[Array, " C"]:
+    sh = scene.shapes
+    rho_a, rho_b = sh.rho[fc.body_a, fc.vertex], sh.rho[fc.body_b, fc.edge]
+    one = lambda qa, qb, ra, rb, eb: _depth(qa, qb, ra, rb, eb)[0]
+    return jax.vmap(one)(q_all[fc.body_a], q_all[fc.body_b], rho_a, rho_b, sh.e[fc.body_b, fc.edge])
+
+
+def _acting(scene: Scene, fc: FrozenContacts, q_all) -> Bool[Array, " C"]:
+    """Which listed contacts may act: all of them (the clipped law ``max(0, c Delta + mu
+    dDelta)`` switches them off, continuously), or those with ``Delta > 0`` when
+    ``fc.depth_mask`` or when tension is not clipped."""
+    if fc.depth_mask or not scene.config.clip_tension:
+        return fc.listed & (_depths(scene, fc, q_all) > 0.0)
+    return fc.listed
+
+
+def frozen_forces(
+    scene: Scene, fc: FrozenContacts, q_all, v_all, h
+) -> ContactForces:
+    """Forces of the frozen list at body poses and velocities ``(bodies, 3)``: a listed
+    contact acts as :func:`_acting` says; ``h`` (s) is the step of the stick law."""
+    mask = _acting(scene, fc, q_all)
+    return contact_forces(
+        scene.shapes, scene.params, scene.config, q_all, v_all,
+        fc.body_a, fc.body_b, fc.vertex, fc.edge, mask, fc.xi, h,
+    )  # fmt: skip
+
+
+def _grain_forces(scene: Scene, fc: FrozenContacts, t, q, v, h):
+    """Contact plus gravity loads on the grains ``(grains, 3)`` (N, N, N m per m) and the
+    contact forces."""
+    q_all, v_all = all_bodies(scene, t, q, v)
+    cf = frozen_forces(scene, fc, q_all, v_all, h)
+    load = body_loads(scene.n_bodies, q_all, cf)[: scene.n_grains]
+    if scene.config.gravity:
+        load = load.at[:, 1].add(-scene.shapes.mass[: scene.n_grains] * scene.params.g)
+    return load, cf
+
+
+def _mass(scene: Scene) -> Float[Array, "grains 3"]:
+    g = scene.n_grains
+    return jnp.stack([scene.shapes.mass[:g]] * 2 + [scene.shapes.inertia[:g]], axis=1)
+
+
+# --- Park's formulas ----------------------------------------------------------------------
+
+
+class _History(eqx.Module):
+    """The known part of one step: ``hq``, ``hv`` ``(grains, 3)``, the predictor and ``h``."""
+
+    hq: Float[Array, "grains 3"]
+    hv: Float[Array, "grains 3"]
+    q_pred: Float[Array, "grains 3"]
+    h: Float[Array, ""]
+
+    def velocity(self, q):
+        return (A1 / self.h) * q + self.hq
+
+    def acceleration(self, q):
+        return (A0 / self.h**2) * q + (A1 / self.h) * self.hq + self.hv
+
+
+def _history(q0, v0, st: ParkState, h) -> _History:
+    hq = -(15.0 * q0 - 6.0 * st.q1 + st.q2) / (6.0 * h)
+    hv = -(15.0 * v0 - 6.0 * st.v1 + st.v2) / (6.0 * h)
+    return _History(hq, hv, 3.0 * q0 - 3.0 * st.q1 + st.q2, h)
+
+
+def park_residual(scene: Scene, fc: FrozenContacts, t1, q, hist: _History):
+    """``R(q) = M a(q) - F(q, v(q), t1)`` ``(grains, 3)`` (N, N, N m per m) on the frozen
+    list, and the contact forces."""
+    load, cf = _grain_forces(scene, fc, t1, q, hist.velocity(q), hist.h)
+    return _mass(scene) * hist.acceleration(q) - load, cf
+
+
+def taylor_history(scene: Scene, t0, q0, v0, cs: ContactState, h) -> ParkState:
+    """A fresh :class:`ParkState`: Taylor history at ``t0`` spaced at step ``h`` (s), with the
+    acceleration from the explicit forces (friction history of ``cs``, no stick increment)."""
+    load, _, _, _ = loads(scene, t0, q0, v0, cs, jnp.zeros((), q0.dtype))
+    a = accelerations(scene, load)
+    back = lambda j: (q0 - j * h * v0 + 0.5 * (j * h) ** 2 * a, v0 - j * h * a)
+    (q1, v1), (q2, v2) = back(1.0), back(2.0)
+    zero = jnp.zeros((), jnp.int32)
+    h = jnp.asarray(h, q0.dtype)
+    return ParkState(cs, q1, q2, v1, v2, h, zero, zero, zero)
+
+
+# --- iteration matrices -------------------------------------------------------------------
+
+
+def _contact_blocks(scene: Scene, fc: FrozenContacts, q_all, v_all, h):
+    """``K_ii``, ``C_ii`` ``(bodies, 3, 3)``: derivatives of each contact's load on its two
+    bodies with respect to the same body's pose and velocity, summed per body."""
+    mask = _acting(scene, fc, q_all)
+
+    def one(a, b, vertex, edge, on, xi):
+        two = jnp.stack([a, b])
+        sub = jax.tree_util.tree_map(lambda x: x[two], scene.shapes)
+        col = lambda x: jnp.reshape(x, (1,))
+        i0, i1 = jnp.zeros(1, jnp.int32), jnp.ones(1, jnp.int32)
+
+        def load(q2, v2):
+            cf = contact_forces(
+                sub, scene.params, scene.config, q2, v2, i0, i1, col(vertex), col(edge),
+                col(on), col(xi), h,
+            )  # fmt: skip
+            return body_loads(2, q2, cf)
+
+        jq, jv = jax.jacfwd(load, argnums=(0, 1))(q_all[two], v_all[two])
+        own = lambda j: jnp.stack([j[0, :, 0, :], j[1, :, 1, :]])
+        return own(jq), own(jv)
+
+    kb, cb = jax.vmap(one)(fc.body_a, fc.body_b, fc.vertex, fc.edge, mask, fc.xi)
+    total = lambda blk: (
+        jnp.zeros((scene.n_bodies, 3, 3), blk.dtype).at[fc.body_a].add(blk[:, 0])
+        .at[fc.body_b].add(blk[:, 1])
+    )  # fmt: skip
+    return total(kb), total(cb)
+
+
+def block_matrix(scene: Scene, fc: FrozenContacts, t1, q, hist: _History):
+    """Per-grain blocks ``G_i = M_i a0/h^2 - (a1/h) C_ii - K_ii`` ``(grains, 3, 3)``."""
+    q_all, v_all = all_bodies(scene, t1, q, hist.velocity(q))
+    k, c = _contact_blocks(scene, fc, q_all, v_all, hist.h)
+    g = scene.n_grains
+    m = jax.vmap(jnp.diag)(_mass(scene)) * (A0 / hist.h**2)
+    return m - (A1 / hist.h) * c[:g] - k[:g]
+
+
+def _increment(kind: JacobianKind, scene, fc, t1, q, hist, r):
+    """The Newton increment ``-G^{-1} R`` ``(grains, 3)`` for the chosen iteration matrix."""
+    if kind == "none":
+        return -r / (_mass(scene) * (A0 / hist.h**2))
+    if kind == "block":
+        g = jax.lax.stop_gradient(block_matrix(scene, fc, t1, q, hist))
+        return -jnp.linalg.solve(g, r[..., None])[..., 0]
+    n = q.size
+    fun = lambda x: park_residual(scene, fc, t1, x.reshape(q.shape), hist)[0].reshape(-1)
+    jac = jax.lax.stop_gradient(jax.jacfwd(fun)(q.reshape(-1)))
+    return -jnp.linalg.solve(jac.reshape(n, n), r.reshape(-1)).reshape(q.shape)
+
+
+# --- the Newton iteration -----------------------------------------------------------------
+
+
+class _Newton(eqx.Module):
+    """Carry of the iteration: iterate `q`, norm of the last increment, count, flags and the
+    forces of the last residual evaluation."""
+
+    q: Float[Array, "grains 3"]
+    norm: Float[Array, ""]
+    k: Int[Array, ""]
+    done: Bool[Array, ""]
+    cf: ContactForces
+
+
+def _scaled_norm(scene: Scene, dq, q, atol, rtol):
+    """``max |dq| / (atol + rtol |q|)``, angles as arc length at the circumradius."""
+    g = scene.n_grains
+    scale = jnp.stack([jnp.ones(g), jnp.ones(g), scene.shapes.radius[:g]], 1).astype(q.dtype)
+    err = jnp.abs(dq) * scale / (atol + rtol * jnp.abs(q) * scale)
+    return jax.lax.stop_gradient(jnp.max(err))
+
+
+class Park(diffrax.AbstractSolver):
+    """Park's implicit method for the grain equations, as a diffrax solver (fixed step).
+
+    ``args`` of the solve is the :class:`Scene`; ``y`` a :class:`Kin`; the solver state a
+    :class:`ParkState` (contact state, history, Newton counters): build it with
+    :meth:`init` (diffrax does when no ``solver_state`` is passed), :func:`park_state` or
+    run through :func:`park_solve`. Use with ``diffrax.ConstantStepSize``.
+
+    **Fields** (static): `jacobian` ``"block"`` | ``"none"`` | ``"dense"``; `max_iters`
+    (default 8); `kappa` the stop tolerance on the estimated iteration error (0.05);
+    `unroll`: iterate a fixed ``max_iters`` times with ``lax.scan`` (masked after
+    convergence) so reverse-mode gradients work, instead of a ``lax.while_loop``;
+    `depth_mask`: a listed contact acts only while ``Delta > 0`` (always so when tension is
+    not clipped). Off by default: the dashpot makes the force jump from 0 to ``mu dDelta``
+    at ``Delta = 0`` and Newton then cycles between the two sides; without the mask the
+    clipped law ``max(0, c Delta + mu dDelta)`` is continuous.
+
+    **Fields** (traced): `atol` (m, default 1e-7) and `rtol` (1e-7), the scale of the error
+    norm.
+    """
+
+    jacobian: JacobianKind = eqx.field(static=True, default="block")
+    max_iters: int = eqx.field(static=True, default=8)
+    kappa: float = eqx.field(static=True, default=0.05)
+    atol: Float[Array, ""] = eqx.field(default=1e-7, converter=jnp.asarray)
+    rtol: Float[Array, ""] = eqx.field(default=1e-7, converter=jnp.asarray)
+    unroll: bool = eqx.field(static=True, default=False)
+    depth_mask: bool = eqx.field(static=True, default=False)
+
+    term_structure: ClassVar = diffrax.AbstractTerm
+    interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+
+    def __check_init__(self):
+        if self.jacobian not in ("block", "none", "dense"):
+            raise ValueError(
+                f"Park.jacobian must be 'block', 'none' or 'dense'; got {self.jacobian!r}"
+            )
+        if not (isinstance(self.max_iters, int) and self.max_iters >= 1):
+            raise ValueError(f"Park.max_iters must be an integer >= 1; got {self.max_iters!r}")
+        if not self.kappa > 0:
+            raise ValueError(f"Park.kappa must be > 0; got {self.kappa!r}")
+
+    def order(self, terms):
+        return 2
+
+    def init(self, terms, t0, t1, y0: Kin, args) -> ParkState:
+        return taylor_history(args, t0, y0.q, y0.v, init_contacts(args, y0.q), t1 - t0)
+
+    def step(self, terms, t0, t1, y0: Kin, args, solver_state: ParkState, made_jump):
+        if not isinstance(solver_state, ParkState):
+            raise TypeError(
+                "Park needs a ParkState as solver state, got "
+                f"{type(solver_state).__name__}: use park_solve(...) or "
+                "jb.solve(scene, park_state(scene, state, dt), ..., solver=Park())"
+            )
+        scene, st = args, solver_state
+        h = t1 - t0  # the adaptive version resamples the history here when h != st.h
+        hist = _history(y0.q, y0.v, st, h)
+        q_all, _ = all_bodies(scene, t1, hist.q_pred, y0.v)
+        fc, cs = freeze_contacts(scene, q_all, st.contacts, self.depth_mask)
+        it = self._iterate(scene, fc, t1, hist)
+        v1 = hist.velocity(it.q)
+        cs = _store_history(cs, fc, it.cf)
+        failed = ~it.done
+        status = status_code(scene, cs, it.q, v1, y0.status)
+        status = jnp.where(failed, status.astype(jnp.int32) | NEWTON, status).astype(status.dtype)
+        y1 = Kin(it.q, v1, status)
+        new = ParkState(
+            cs, y0.q, st.q1, y0.v, st.v1, jnp.asarray(h, y0.q.dtype), it.k,
+            st.total_iters + it.k, st.failed + failed.astype(jnp.int32),
+        )  # fmt: skip
+        return y1, None, dict(y0=y0, y1=y1), new, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0: Kin, args):
+        return terms.vf(t0, y0, args)
+
+    # -- the iteration --
+
+    def _iterate(self, scene, fc, t1, hist) -> _Newton:
+        """Newton from the predictor until the stop test passes or fails."""
+        q0 = hist.q_pred
+        shape = jax.eval_shape(lambda q: park_residual(scene, fc, t1, q, hist)[1], q0)
+        cf0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
+        f, t = jnp.zeros((), bool), jnp.ones((), q0.dtype)
+        start = _Newton(q0, t, jnp.zeros((), jnp.int32), f, cf0)
+        body = lambda c: self._iteration(scene, fc, t1, hist, c)
+        if not self.unroll:
+            running = lambda c: ~c.done & (c.k < self.max_iters)
+            return jax.lax.while_loop(running, body, start)
+
+        def masked(c, _):
+            new = body(c)
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(c.done, a, b), c, new), None
+
+        return jax.lax.scan(masked, start, None, length=self.max_iters)[0]
+
+    def _iteration(self, scene, fc, t1, hist, c: _Newton) -> _Newton:
+        """One Newton iteration, damped to half a step when the increment barely shrinks
+        (``theta > 0.9``): contact and stick/slip switches make the plain iteration cycle
+        between two iterates, and the half step lands between them."""
+        r, cf = park_residual(scene, fc, t1, c.q, hist)
+        dq = _increment(self.jacobian, scene, fc, t1, c.q, hist, r)
+        norm = _scaled_norm(scene, dq, c.q, self.atol, self.rtol)
+        theta = norm / jnp.maximum(c.norm, jnp.finfo(norm.dtype).tiny)
+        first = c.k == 0
+        slow = ~first & (theta > _THETA_MAX)
+        eta = jnp.where(first, 1.0, theta / jnp.maximum(1.0 - theta, 1e-300))
+        done = (~slow & (eta * norm <= self.kappa)) | (norm <= _FLOOR * self.kappa)
+        step = jnp.where(slow, 0.5, 1.0) * dq
+        return _Newton(c.q + step, norm, c.k + 1, done, cf)
+
+
+# --- entry points -------------------------------------------------------------------------
+
+
+@eqx.filter_jit
+def park_state(scene: Scene, state, dt):
+    """``state`` (a :class:`State`) with its contacts replaced by a :class:`ParkState`
+    (Taylor history at ``state.t`` for step ``dt``, s), so that
+    ``jb.solve(scene, park_state(scene, state, dt), n, dt, solver=Park())`` runs as is.
+
+    A state whose contacts already are a :class:`ParkState` is returned unchanged."""
+    if isinstance(state.contacts, ParkState):
+        return state
+    dt = jnp.asarray(dt, state.q.dtype)
+    st = taylor_history(scene, state.t, state.q, state.v, state.contacts, dt)
+    return dataclasses.replace(state, contacts=st)
+
+
+@eqx.filter_jit
+def park_solve(
+    scene: Scene,
+    state,
+    n_steps: int,
+    dt,
+    *,
+    solver: Park | None = None,
+    n_saves: int = 0,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+):
+    """Integrate ``n_steps`` fixed Park steps of ``dt`` (s) from ``state`` (a :class:`State`
+    whose contacts are a :class:`ContactState`, started with a Taylor history, or a
+    :class:`ParkState` from an earlier run, continued).
+
+    Like :func:`jaxballast.solve`, but a Newton failure (status bit :data:`NEWTON`) does not
+    stop the solve; only overflow and non-finite states do.
+
+    **Returns:** ``(solution, park)``: a :class:`Solution` (its ``final.contacts`` is the
+    plain :class:`ContactState`) and the final :class:`ParkState` (history and counters).
+    """
+    from .._simulate import Solution, State
+
+    solver = Park() if solver is None else solver
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    dt = jnp.asarray(dt, state.q.dtype)
+    st = park_state(scene, state, dt).contacts
+    t0, t1 = state.t, state.t + n_steps * dt
+    ts = t0 + dt * jnp.round(jnp.linspace(1, n_steps, n_saves)) if n_saves else None
+    subs = [diffrax.SubSaveAt(t1=True)] + ([diffrax.SubSaveAt(ts=ts)] if n_saves else [])
+    hard = Status.OVERFLOW | Status.NONFINITE
+    stop = lambda t, y, args, **kw: (y.status.astype(jnp.int32) & hard) > 0
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_no_vector_field), solver, t0, t1, dt,
+        Kin(state.q, state.v, jnp.zeros((), state.q.dtype)), args=scene,
+        saveat=diffrax.SaveAt(subs=subs, solver_state=True),
+        stepsize_controller=diffrax.ConstantStepSize(), max_steps=n_steps + 1,
+        solver_state=st, event=diffrax.Event(stop), throw=False, adjoint=adjoint,
+    )  # fmt: skip
+    final_y = jax.tree_util.tree_map(lambda a: a[0], sol.ys[0])
+    park = sol.solver_state
+    final = State(sol.ts[0][0], final_y.q, final_y.v, park.contacts)
+    empty = lambda tree: jax.tree_util.tree_map(lambda a: a[:0], tree)
+    saved_t, saved = (sol.ts[1], sol.ys[1]) if n_saves else (sol.ts[0][:0], empty(sol.ys[0]))
+    solution = Solution(
+        ts=saved_t, q=saved.q, v=saved.v, final=final,
+        status=final_y.status.astype(jnp.int32), settled=jnp.zeros((), bool),
+        steps=sol.stats["num_steps"],
+    )  # fmt: skip
+    return solution, park
+
+
+def _no_vector_field(t, y: Kin, scene):
+    """Unused by the fixed-step solve (diffrax only needs a term)."""
+    return Kin(y.v, jnp.zeros_like(y.v), jnp.zeros_like(y.status))

@@ -1,0 +1,199 @@
+"""Simulate only what the scene needs (numerics.md §5): an effect switched off in the static
+:class:`PhysicsConfig` is never traced, and "on with a zero coefficient" gives the "off"
+trajectory to round-off. float64 (conftest).
+
+The jaxpr of one solver step is walked recursively (into the sub-jaxprs of jit, cond, scan,
+while, custom_jvp, ...). Each optional term is wrapped in ``jax.named_scope`` in the library
+(``friction``, ``damping``, ``gravity``, ``moving_boundaries``), so its equations carry the
+scope in their source info.
+"""
+
+import functools
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.extend import core as jcore
+
+import jaxballast as jb
+from jaxballast._dynamics import Kin
+
+DT = 5e-5  # s
+EFFECTS = ("friction", "damping", "gravity", "moving_boundaries")
+ALL_OFF = dict(friction="none", damping=False, gravity=False, moving_boundaries=False)
+SINGLE_ON = {
+    "friction": dict(ALL_OFF, friction="stick_slip"),
+    "regularized": dict(ALL_OFF, friction="regularized"),
+    "damping": dict(ALL_OFF, damping=True),
+    "gravity": dict(ALL_OFF, gravity=True),
+    "moving_boundaries": dict(ALL_OFF, moving_boundaries=True),
+}
+
+
+def rect(cx, cy, w, h, phi=0.0):
+    """CCW rectangle ``(4, 2)`` (m) centred at ``(cx, cy)``, turned by ``phi`` (rad)."""
+    c, s = math.cos(phi), math.sin(phi)
+    base = np.array([[-w, -h], [w, -h], [w, h], [-w, h]]) / 2
+    return base @ np.array([[c, -s], [s, c]]).T + [cx, cy]
+
+
+@functools.cache
+def scene_and_state():
+    """A plank on the floor of a box and a tilted block thrown down and sideways onto it: the
+    block hits, slides and rocks, so normal, damping and friction forces all act."""
+    plank = rect(0.15, 0.005, 0.08, 0.01)
+    block = rect(0.13, 0.0205, 0.02, 0.02, phi=0.05)
+    scene, q0 = jb.make_scene([plank, block], jb.box_polygons(0.3, 0.15, 0.02))
+    v0 = jnp.zeros_like(q0).at[1].set(jnp.array([0.08, -0.1, 0.5]))
+    return scene, jb.initial_state(scene, q0, v0)
+
+
+def _step(scene, t, y, cs):
+    """One semi-implicit Euler step of ``DT`` (what ``jb.solve`` iterates)."""
+    y1, _, _, cs1, _ = jb.SemiImplicitEuler().step(None, t, t + DT, y, scene, cs, False)
+    return y1, cs1
+
+
+step = eqx.filter_jit(_step)
+
+
+def step_jaxpr(**config) -> jcore.Jaxpr:
+    scene, state = scene_and_state()
+    y = Kin(state.q, state.v, jnp.zeros((), state.q.dtype))
+    closed = eqx.filter_make_jaxpr(_step)(scene.with_config(**config), state.t, y, state.contacts)
+    return closed[0].jaxpr
+
+
+def _sub_jaxprs(eqn):
+    for value in eqn.params.values():
+        for item in value if isinstance(value, (tuple, list)) else (value,):
+            if isinstance(item, jcore.ClosedJaxpr):
+                yield item.jaxpr
+            elif isinstance(item, jcore.Jaxpr):
+                yield item
+
+
+def walk(jaxpr: jcore.Jaxpr, scope: str = ""):
+    """Every equation, recursively, with its full scope path ``outer/inner/...``."""
+    for eqn in jaxpr.eqns:
+        path = f"{scope}/{eqn.source_info.name_stack}"
+        yield eqn, path
+        for sub in _sub_jaxprs(eqn):
+            yield from walk(sub, path)
+
+
+def census(jaxpr):
+    """``(equation count, primitive names per equation, scope names seen)``."""
+    eqns = list(walk(jaxpr))
+    scopes = {part for _, path in eqns for part in path.split("/") if part}
+    return len(eqns), [e.primitive.name for e, _ in eqns], scopes, eqns
+
+
+@functools.cache
+def census_of(name):
+    return census(step_jaxpr(**config_of(name)))
+
+
+def test_walk_reaches_nested_jaxprs():
+    n_top = len(step_jaxpr().eqns)
+    count, prims, _, _ = census_of("default")
+    assert count > n_top  # the walk went below the top level
+    assert {"cond", "jit"} <= set(prims)  # neighbour-list rebuild (cond), jitted stages
+
+
+def config_of(name) -> dict:
+    return ALL_OFF if name == "all_off" else ({} if name == "default" else SINGLE_ON[name])
+
+
+@pytest.mark.parametrize("name", ["all_off", "default", *SINGLE_ON])
+def test_scopes_present_exactly_for_effects_that_are_on(name):
+    config = jb.PhysicsConfig(**config_of(name))
+    on = {
+        "friction": config.friction != "none",
+        "damping": config.damping,
+        "gravity": config.gravity,
+        "moving_boundaries": config.moving_boundaries,
+    }
+    _, _, scopes, _ = census_of(name)
+    for effect in EFFECTS:
+        assert (effect in scopes) == on[effect], (name, effect, sorted(scopes))
+
+
+def test_all_off_traces_fewer_equations_than_any_single_effect():
+    n_off = census_of("all_off")[0]
+    for name in SINGLE_ON:
+        n_on = census_of(name)[0]
+        assert n_on > n_off, (name, n_on, n_off)
+    n_default = census_of("default")[0]
+    # the default (stick-slip friction, damping, gravity) is at least as big as each part
+    for name in ("friction", "damping", "gravity"):
+        assert n_default >= census_of(name)[0]
+    # rough additivity: the default costs about the sum of its effects (damping adds a term
+    # inside the stick law too, so allow a margin)
+    extra = sum(census_of(k)[0] - n_off for k in ("friction", "damping", "gravity"))
+    assert 0.8 * extra <= n_default - n_off <= 1.5 * extra
+
+
+def test_friction_off_has_no_friction_operations():
+    _, prims_off, _, eqns_off = census_of("all_off")
+    _, prims_on, _, eqns_on = census_of("friction")
+    in_friction = lambda eqns: [e.primitive.name for e, path in eqns if "friction" in path]
+    assert in_friction(eqns_off) == []
+    # the stick test |F*| <= f lambda and the slide force f lambda sign(F*) of the stick law
+    assert {"abs", "sign", "le"} <= set(in_friction(eqns_on))
+    assert prims_on.count("sign") > prims_off.count("sign")
+    assert prims_on.count("abs") > prims_off.count("abs")
+
+
+def test_friction_off_is_not_traced_in_a_whole_solve():
+    scene, state = scene_and_state()
+    solve = lambda sc, st: jb.solve(sc, st, 10, DT)
+    scopes = lambda sc: census(eqx.filter_make_jaxpr(solve)(sc, state)[0].jaxpr)[2]
+    assert "friction" not in scopes(scene.with_config(friction="none"))
+    assert "friction" in scopes(scene)
+
+
+# --------------------------------------------------------------------------------------------
+# "on with a zero coefficient" equals "off"
+
+
+def trajectory(scene, state, n=300):
+    """Poses and velocities ``(n, grains, 6)`` of ``n`` steps of ``DT``."""
+    y = Kin(state.q, state.v, jnp.zeros((), state.q.dtype))
+    cs, t, out = state.contacts, state.t, []
+    for _ in range(n):
+        y, cs = step(scene, t, y, cs)
+        t = t + DT
+        out.append(np.concatenate([np.asarray(y.q), np.asarray(y.v)], 1))
+    assert int(y.status) == 0
+    return np.stack(out)
+
+
+@functools.cache
+def reference():
+    """The trajectory of the default scene (all effects on, default coefficients)."""
+    scene, state = scene_and_state()
+    return trajectory(scene, state)
+
+
+def test_friction_on_with_zero_coefficient_matches_friction_off():
+    scene, state = scene_and_state()
+    with_zero = trajectory(scene.with_params(friction=0.0), state)
+    without = trajectory(scene.with_config(friction="none"), state)
+    np.testing.assert_allclose(with_zero, without, rtol=0, atol=1e-12)
+    assert np.abs(reference() - without).max() > 1e-6  # friction matters at f = 0.6
+
+
+def test_every_effect_on_with_zero_coefficients_matches_all_off():
+    """Stick-slip friction with f = 0, damping with beta = 0, gravity with g = 0 and moving
+    boundaries with zero amplitude (the default motion) together equal all four off. (One
+    comparison for all four keeps the number of compilations down; each term is shown to be
+    absent from the jaxpr when off by the tests above.)"""
+    scene, state = scene_and_state()
+    zeros = scene.with_config(moving_boundaries=True).with_params(friction=0.0, beta=0.0, g=0.0)
+    with_zero = trajectory(zeros, state)
+    without = trajectory(scene.with_config(**ALL_OFF), state)
+    np.testing.assert_allclose(with_zero, without, rtol=0, atol=1e-12)
+    assert np.abs(reference() - without).max() > 1e-6
