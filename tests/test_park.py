@@ -53,11 +53,16 @@ def _random_grains(seed=3):
     return polys
 
 
-@eqx.filter_jit
 def _run(solver, scene, q, v, n, dt):
-    """``n`` fixed steps of ``dt`` from ``(q, v)`` at t = 0 (``n`` traced: one compile per
-    solver). Returns the final :class:`Kin`, the solver state, the poses after every
-    ``stride``-th step ``(N_SAVE, grains, 3)`` with the stride, and the largest kinetic energy."""
+    """``n`` fixed steps of ``dt`` from ``(q, v)`` at t = 0 (``n`` and ``dt`` traced: one
+    compile per solver). Returns the final :class:`Kin`, the solver state, the poses after
+    every ``stride``-th step ``(N_SAVE, grains, 3)`` with the stride, and the largest kinetic
+    energy."""
+    return _run_jit(solver, scene, q, v, jnp.asarray(n), jnp.asarray(dt, q.dtype))
+
+
+@eqx.filter_jit
+def _run_jit(solver, scene, q, v, n, dt):
     y = Kin(q, v, jnp.zeros((), q.dtype))
     state = solver.init(None, jnp.zeros((), q.dtype), dt, y, scene)
     stride = (n + N_SAVE - 1) // N_SAVE
@@ -75,10 +80,15 @@ def _run(solver, scene, q, v, n, dt):
     return y, state, saved, stride, ke
 
 
-@eqx.filter_jit
 def _one_step(solver, scene, y: Kin, state: ParkState, t0, dt):
     """One Park step, and the residual ``(grains, 3)`` (N) of that step's equation on the same
     frozen contact list at the result and at the predictor."""
+    t0, dt = jnp.asarray(t0, y.q.dtype), jnp.asarray(dt, y.q.dtype)
+    return _one_step_jit(solver, scene, y, state, t0, dt)
+
+
+@eqx.filter_jit
+def _one_step_jit(solver, scene, y: Kin, state: ParkState, t0, dt):
     y1, _, _, state1, _ = solver.step(None, t0, t0 + dt, y, scene, state, False)
     hist = _history(y.q, y.v, state, dt)
     q_all, _ = all_bodies(scene, t0 + dt, hist.q_pred, y.v)
@@ -110,7 +120,7 @@ def test_order_two_park_one_explicit():
     k_c, beta, width, duration = 200.0, 0.1, 0.04, 0.03
     d_eq = 9.81 / (2.0 * k_c**2)
     d0 = d_eq * np.array([1.3, 1.5, 1.7])
-    polys = [_square(x, -d, width) for x, d in zip((0.04, 0.1, 0.16), d0)]
+    polys = [_square(x, -d, width) for x, d in zip((0.04, 0.1, 0.16), d0, strict=True)]
     scene, q0 = _scene(polys, k_c=k_c, beta=beta)
     steps = np.array([32, 64, 128, 256])
     errors = {}
@@ -144,7 +154,7 @@ def test_stiff_contacts_park_bounded_explicit_diverges():
     n = int(0.1 / dt)
     assert dt > 3.0 * float(jb.stable_step(scene.params, scene.shapes, 3))
     v0 = jnp.zeros_like(q0)
-    y, _, _, _, ke = _run(jb.SemiImplicitEuler(), scene, q0, v0, int(0.03 / dt), dt)
+    y, _, _, _, ke = _run(jb.SemiImplicitEuler(), scene, q0, v0, n, dt)
     blown = ~np.isfinite(float(ke)) or float(ke) > 1e3 or int(y.status) & Status.NONFINITE
     assert blown, float(ke)
 
@@ -180,7 +190,7 @@ def test_resting_stack_converges_in_few_iterations():
     """A pyramid of three squares on the floor (default k_c = 2000 rad/s, h k_c = 0.2)."""
     widths, x = (0.06, 0.045, 0.03), 0.1
     bottoms = np.cumsum([0.0, *widths[:-1]])
-    polys = [_square(x, b, w) for b, w in zip(bottoms, widths)]
+    polys = [_square(x, b, w) for b, w in zip(bottoms, widths, strict=True)]
     scene, q0 = _scene(polys)
     n, dt = 500, 1e-4
     y, state, saved, stride, _ = _run(Park(), scene, q0, jnp.zeros_like(q0), n, dt)

@@ -20,8 +20,8 @@ fast (contact) modes.
   detected once; iterations update the depth, its rate, which contacts act (with clipped
   tension a listed contact acts while ``max(0, c Delta + mu dDelta) > 0``, a continuous
   law; with ``depth_mask`` or unclipped tension only while ``Delta > 0``) and the stick/slip
-  return map. The new ``xi`` is stored in the
-  contact slots after the iteration, as :func:`update_contacts` does.
+  return map. The new ``xi`` (from the last residual evaluation) is stored in the contact
+  slots after the iteration, as :func:`update_contacts` does.
 - **Newton** ``q <- q - G^{-1} R`` with the full residual and, by `jacobian`: ``"block"``
   per-body ``3 x 3`` blocks ``G_i = M_i a0/h^2 - (a1/h) C_ii - K_ii`` (``K_ii``, ``C_ii`` the
   derivatives of the contact loads on body i with respect to its own ``q_i`` and ``qdot_i``,
@@ -63,8 +63,15 @@ from .._scene import Scene
 from ._explicit import status_code
 
 __all__ = [
-    "NEWTON", "Park", "ParkState", "FrozenContacts", "freeze_contacts", "frozen_forces",
-    "park_residual", "park_state", "park_solve",
+    "NEWTON",
+    "Park",
+    "ParkState",
+    "FrozenContacts",
+    "freeze_contacts",
+    "frozen_forces",
+    "park_residual",
+    "park_state",
+    "park_solve",
 ]
 
 NEWTON = 4
@@ -82,9 +89,9 @@ class ParkState(eqx.Module):
 
     `contacts`: the :class:`ContactState`; `q1`, `q2`, `v1`, `v2` ``(grains, 3)`` the history
     ``q_{n-1}``, ``q_{n-2}``, ``v_{n-1}``, ``v_{n-2}`` (poses m, m, rad; velocities m/s, rad/s);
-    `h` the step (s) the history is spaced at; `iters` Newton iterations of the last step;
-    `total_iters` all
-    iterations so far; `failed` steps whose iteration did not converge.
+    `h` the step (s) the history is spaced at (the adaptive version resamples the history
+    when the step changes); `iters` Newton iterations of the last step; `total_iters` all
+    iterations so far; `failed` steps whose iteration did not converge (accepted anyway).
     """
 
     contacts: ContactState
@@ -175,9 +182,7 @@ def _acting(scene: Scene, fc: FrozenContacts, q_all) -> Bool[Array, " C"]:
     return fc.listed
 
 
-def frozen_forces(
-    scene: Scene, fc: FrozenContacts, q_all, v_all, h
-) -> ContactForces:
+def frozen_forces(scene: Scene, fc: FrozenContacts, q_all, v_all, h) -> ContactForces:
     """Forces of the frozen list at body poses and velocities ``(bodies, 3)``: a listed
     contact acts as :func:`_acting` says; ``h`` (s) is the step of the stick law."""
     mask = _acting(scene, fc, q_all)
@@ -371,6 +376,15 @@ class Park(diffrax.AbstractSolver):
     def init(self, terms, t0, t1, y0: Kin, args) -> ParkState:
         return taylor_history(args, t0, y0.q, y0.v, init_contacts(args, y0.q), t1 - t0)
 
+    def wrap_contacts(self, scene: Scene, state, dt) -> ParkState:
+        """The solver state to start from a :class:`State` with step ``dt`` (s): its
+        contacts if they already are a :class:`ParkState` (a continued run), else a Taylor
+        history at ``state.t`` keeping the friction history of its :class:`ContactState`."""
+        if isinstance(state.contacts, ParkState):
+            return state.contacts
+        dt = jnp.asarray(dt, state.q.dtype)
+        return taylor_history(scene, state.t, state.q, state.v, state.contacts, dt)
+
     def step(self, terms, t0, t1, y0: Kin, args, solver_state: ParkState, made_jump):
         if not isinstance(solver_state, ParkState):
             raise TypeError(
@@ -402,7 +416,7 @@ class Park(diffrax.AbstractSolver):
     # -- the iteration --
 
     def _iterate(self, scene, fc, t1, hist) -> _Newton:
-        """Newton from the predictor until the stop test passes or fails."""
+        """Newton from the predictor until the stop test passes or `max_iters` is reached."""
         q0 = hist.q_pred
         shape = jax.eval_shape(lambda q: park_residual(scene, fc, t1, q, hist)[1], q0)
         cf0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
@@ -441,15 +455,12 @@ class Park(diffrax.AbstractSolver):
 @eqx.filter_jit
 def park_state(scene: Scene, state, dt):
     """``state`` (a :class:`State`) with its contacts replaced by a :class:`ParkState`
-    (Taylor history at ``state.t`` for step ``dt``, s), so that
+    (:meth:`Park.wrap_contacts`), so that
     ``jb.solve(scene, park_state(scene, state, dt), n, dt, solver=Park())`` runs as is.
 
-    A state whose contacts already are a :class:`ParkState` is returned unchanged."""
-    if isinstance(state.contacts, ParkState):
-        return state
-    dt = jnp.asarray(dt, state.q.dtype)
-    st = taylor_history(scene, state.t, state.q, state.v, state.contacts, dt)
-    return dataclasses.replace(state, contacts=st)
+    Note: ``jb.solve`` stops at the first raised status bit, :data:`NEWTON` included; use
+    :func:`park_solve` to go on past Newton failures."""
+    return dataclasses.replace(state, contacts=Park().wrap_contacts(scene, state, dt))
 
 
 @eqx.filter_jit
@@ -473,37 +484,42 @@ def park_solve(
     **Returns:** ``(solution, park)``: a :class:`Solution` (its ``final.contacts`` is the
     plain :class:`ContactState`) and the final :class:`ParkState` (history and counters).
     """
-    from .._simulate import Solution, State
+    from .._simulate import _vector_field
 
     solver = Park() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     dt = jnp.asarray(dt, state.q.dtype)
-    st = park_state(scene, state, dt).contacts
-    t0, t1 = state.t, state.t + n_steps * dt
-    ts = t0 + dt * jnp.round(jnp.linspace(1, n_steps, n_saves)) if n_saves else None
-    subs = [diffrax.SubSaveAt(t1=True)] + ([diffrax.SubSaveAt(ts=ts)] if n_saves else [])
     hard = Status.OVERFLOW | Status.NONFINITE
     stop = lambda t, y, args, **kw: (y.status.astype(jnp.int32) & hard) > 0
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_no_vector_field), solver, t0, t1, dt,
+        diffrax.ODETerm(_vector_field), solver, state.t, state.t + n_steps * dt, dt,
         Kin(state.q, state.v, jnp.zeros((), state.q.dtype)), args=scene,
-        saveat=diffrax.SaveAt(subs=subs, solver_state=True),
+        saveat=_saveat(state.t, dt, n_steps, n_saves),
         stepsize_controller=diffrax.ConstantStepSize(), max_steps=n_steps + 1,
-        solver_state=st, event=diffrax.Event(stop), throw=False, adjoint=adjoint,
+        solver_state=solver.wrap_contacts(scene, state, dt), event=diffrax.Event(stop),
+        throw=False, adjoint=adjoint,
     )  # fmt: skip
+    return _solution(sol, n_saves), sol.solver_state
+
+
+def _saveat(t0, dt, n_steps: int, n_saves: int) -> diffrax.SaveAt:
+    """The final state, ``n_saves`` evenly spaced states, the solver state."""
+    subs = [diffrax.SubSaveAt(t1=True)]
+    if n_saves:
+        subs.append(diffrax.SubSaveAt(ts=t0 + dt * jnp.round(jnp.linspace(1, n_steps, n_saves))))
+    return diffrax.SaveAt(subs=subs, solver_state=True)
+
+
+def _solution(sol, n_saves: int):
+    """A :class:`Solution` whose final state holds the plain :class:`ContactState`."""
+    from .._simulate import Solution, State
+
     final_y = jax.tree_util.tree_map(lambda a: a[0], sol.ys[0])
-    park = sol.solver_state
-    final = State(sol.ts[0][0], final_y.q, final_y.v, park.contacts)
+    final = State(sol.ts[0][0], final_y.q, final_y.v, sol.solver_state.contacts)
     empty = lambda tree: jax.tree_util.tree_map(lambda a: a[:0], tree)
     saved_t, saved = (sol.ts[1], sol.ys[1]) if n_saves else (sol.ts[0][:0], empty(sol.ys[0]))
-    solution = Solution(
+    return Solution(
         ts=saved_t, q=saved.q, v=saved.v, final=final,
         status=final_y.status.astype(jnp.int32), settled=jnp.zeros((), bool),
         steps=sol.stats["num_steps"],
     )  # fmt: skip
-    return solution, park
-
-
-def _no_vector_field(t, y: Kin, scene):
-    """Unused by the fixed-step solve (diffrax only needs a term)."""
-    return Kin(y.v, jnp.zeros_like(y.v), jnp.zeros_like(y.status))
