@@ -121,5 +121,11 @@ def make_scene(
 
 
 def default_capacity(n_grains: int, skin: float = 0.005) -> Capacity:
-    """Buffer sizes that suffice for a dense 2-D packing of ``n_grains`` (grown on overflow)."""
-    return Capacity(pairs=4 * n_grains + 16, cell=8, skin=skin, contacts=8 * n_grains + 32)
+    """Buffer sizes for a dense 2-D packing of ``n_grains``: a settled bed of ballast grains
+    uses about 2.7 candidate pairs, 1.8 vertex contacts and 4.3 edge-test candidates per
+    grain (experiments/README.md); the margins here are about 1.2-1.5x, and ``simulate``
+    grows any buffer that overflows."""
+    n = n_grains
+    return Capacity(
+        pairs=3 * n + 16, cell=8, skin=skin, contacts=3 * n + 64, candidates=6 * n + 128
+    )
