@@ -33,6 +33,8 @@ class Status:
 
     OVERFLOW = 1
     NONFINITE = 2
+    NEWTON = 4  # an implicit step's Newton iteration did not converge (step accepted)
+    HARD = OVERFLOW | NONFINITE  # bits that stop a solve
 
 
 def boundary_state(scene: Scene, t) -> tuple[Float[Array, "B 3"], Float[Array, "B 3"]]:

@@ -88,7 +88,7 @@ def _vector_field(t, y: Kin, scene: Scene):
 
 
 def _events(scene: Scene, t0, settle: Settle | None):
-    stop_on_status = lambda t, y, args, **kw: y.status > 0
+    stop_on_status = lambda t, y, args, **kw: (y.status.astype(jnp.int32) & Status.HARD) > 0
     if settle is None:
         return diffrax.Event(stop_on_status)
     ke, t_min = settle.kinetic_energy, settle.min_time
@@ -96,7 +96,6 @@ def _events(scene: Scene, t0, settle: Settle | None):
     return diffrax.Event([stop_on_status, settled])
 
 
-@eqx.filter_jit
 def solve(
     scene: Scene,
     state: State,
@@ -115,10 +114,25 @@ def solve(
 
     ``n_saves`` evenly spaced snapshots are saved over the run (the final state is always
     returned). Failures are values: check ``status`` (or use :func:`simulate`, which does).
+    The solve stops early on a hard :class:`Status` bit (overflow, non-finite state); an
+    implicit solver's Newton failures are counted in ``status`` and the solve goes on.
+    A solver with a ``wrap_contacts(scene, state, dt)`` method (e.g. ``Park``) builds its own
+    solver state from ``state``; the returned ``final.contacts`` is always a
+    :class:`ContactState`. ``dt`` is traced: a new value does not recompile.
     """
+    dt = jnp.asarray(dt, jnp.asarray(state.q).dtype)
+    return _solve(
+        scene, state, n_steps, dt, n_saves=n_saves, settle=settle, solver=solver,
+        adjoint=adjoint, progress=progress,
+    )  # fmt: skip
+
+
+@eqx.filter_jit
+def _solve(scene, state, n_steps, dt, *, n_saves, settle, solver, adjoint, progress):
     solver = SemiImplicitEuler() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    dt = jnp.asarray(dt, state.q.dtype)
+    wrap = getattr(solver, "wrap_contacts", None)
+    solver_state = state.contacts if wrap is None else wrap(scene, state, dt)
     t0 = state.t
     t1 = t0 + n_steps * dt
     ts = t0 + dt * _save_steps(n_steps, n_saves) if n_saves else None
@@ -136,14 +150,15 @@ def solve(
         saveat=saveat,
         stepsize_controller=diffrax.ConstantStepSize(),
         max_steps=n_steps + 1,
-        solver_state=state.contacts,
+        solver_state=solver_state,
         event=_events(scene, t0, settle),
         throw=False,
         adjoint=adjoint,
         progress_meter=diffrax.NoProgressMeter() if meter is None else meter,
     )
     final_y = jax.tree_util.tree_map(lambda a: a[0], sol.ys[0])
-    final = State(sol.ts[0][0], final_y.q, final_y.v, sol.solver_state)
+    contacts = getattr(sol.solver_state, "contacts", sol.solver_state)
+    final = State(sol.ts[0][0], final_y.q, final_y.v, contacts)
     settled = jnp.zeros((), bool)
     if settle is not None:
         settled = jnp.asarray(sol.event_mask[1])
@@ -209,10 +224,9 @@ def simulate(
         _check_step(scene, dt)
     n_steps = max(1, int(round(duration / dt)))
     for retry in range(max_retries + 1):
-        # dt as an array, so that a new step size does not recompile ``solve``
         sol = solve(
-            scene, state, n_steps, jnp.asarray(dt, state.q.dtype), n_saves=n_saves,
-            settle=settle, solver=solver, progress=progress,
+            scene, state, n_steps, dt, n_saves=n_saves, settle=settle, solver=solver,
+            progress=progress,
         )  # fmt: skip
         status = int(sol.status)
         if status & Status.OVERFLOW:
@@ -222,6 +236,14 @@ def simulate(
             raise SimulationError(
                 "the state became non-finite (NaN or inf); the step dt="
                 f"{dt:g} s is probably above the stable step {_proposed_step(scene):g} s"
+            )
+        if status & Status.NEWTON:
+            import warnings
+
+            warnings.warn(
+                "some implicit steps did not converge within the Newton iteration limit and "
+                "were accepted; lower dt or raise max_iters",
+                stacklevel=2,
             )
         _report_depth(sol.final.contacts.flags, warn_depth)
         return Run(scene, sol, retry)

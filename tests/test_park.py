@@ -284,8 +284,8 @@ def test_taylor_history_of_a_falling_grain():
 
 
 def test_runs_through_solve_and_park_solve():
-    """``jb.solve`` with a Park state and :func:`park_solve` take the same steps as the runner;
-    a bare contact state is refused with a clear error."""
+    """``jb.solve`` (from a plain state or a Park state) and :func:`park_solve` take the same
+    steps as the runner, and hand back a plain contact state."""
     scene, q0 = _scene(_random_grains())
     state = jb.initial_state(scene, q0)
     n, dt = 40, 1e-4
@@ -297,9 +297,10 @@ def test_runs_through_solve_and_park_solve():
 
     via_solve = jb.solve(scene, park_state(scene, state, dt), n, dt, solver=Park())
     np.testing.assert_allclose(via_solve.final.q, sol.final.q, rtol=0, atol=1e-15)
-    assert isinstance(via_solve.final.contacts, ParkState)
-    with pytest.raises(TypeError, match="ParkState"):
-        jb.solve(scene, state, 2, dt, solver=Park())
+    assert isinstance(via_solve.final.contacts, jb.ContactState)
+    plain = jb.solve(scene, state, n, dt, solver=Park())
+    np.testing.assert_allclose(plain.final.q, sol.final.q, rtol=0, atol=1e-15)
+    assert isinstance(plain.final.contacts, jb.ContactState)
 
 
 def test_options_are_checked():

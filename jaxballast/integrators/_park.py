@@ -74,7 +74,7 @@ __all__ = [
     "park_solve",
 ]
 
-NEWTON = 4
+NEWTON = Status.NEWTON
 """Status bit: a Newton iteration of a step did not converge (the step was accepted)."""
 
 A1 = 5.0 / 3.0
