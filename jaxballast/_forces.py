@@ -26,7 +26,9 @@ from jaxtyping import Array, Bool, Float, Int
 from ._config import Params, PhysicsConfig
 from ._geometry import Shapes, rotation
 
-__all__ = ["ContactForces", "contact_kinematics", "normal_force", "friction_force", "contact_forces"]
+__all__ = [
+    "ContactForces", "contact_kinematics", "normal_force", "friction_force", "contact_forces",
+]
 
 
 def _perp(a):

@@ -107,6 +107,8 @@ def solve(
     solver: diffrax.AbstractSolver | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
     progress: bool = False,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    max_steps: int | None = None,
 ) -> Solution:
     """Integrate ``n_steps`` fixed steps of ``dt`` (s) from ``state``. Pure and jit-compiled:
     ``jax.vmap`` it over a batch of scenes and states, differentiate it with ``jax.grad``
@@ -119,16 +121,25 @@ def solve(
     A solver with a ``wrap_contacts(scene, state, dt)`` method (e.g. ``Park``) builds its own
     solver state from ``state``; the returned ``final.contacts`` is always a
     :class:`ContactState`. ``dt`` is traced: a new value does not recompile.
+
+    An adaptive `stepsize_controller` (default ``diffrax.ConstantStepSize()``; e.g.
+    ``diffrax.PIDController`` with ``Park``) integrates to ``t0 + n_steps dt`` starting
+    with step ``dt``, in at most `max_steps` steps, accepted and rejected (default
+    ``n_steps + 1``); ``steps`` counts both.
     """
     dt = jnp.asarray(dt, jnp.asarray(state.q).dtype)
     return _solve(
         scene, state, n_steps, dt, n_saves=n_saves, settle=settle, solver=solver,
-        adjoint=adjoint, progress=progress,
+        adjoint=adjoint, progress=progress, stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
     )  # fmt: skip
 
 
 @eqx.filter_jit
-def _solve(scene, state, n_steps, dt, *, n_saves, settle, solver, adjoint, progress):
+def _solve(
+    scene, state, n_steps, dt, *, n_saves, settle, solver, adjoint, progress,
+    stepsize_controller=None, max_steps=None,
+):  # fmt: skip
     solver = SemiImplicitEuler() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     wrap = getattr(solver, "wrap_contacts", None)
@@ -148,8 +159,10 @@ def _solve(scene, state, n_steps, dt, *, n_saves, settle, solver, adjoint, progr
         Kin(state.q, state.v, jnp.zeros((), state.q.dtype)),
         args=scene,
         saveat=saveat,
-        stepsize_controller=diffrax.ConstantStepSize(),
-        max_steps=n_steps + 1,
+        stepsize_controller=(
+            diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
+        ),
+        max_steps=n_steps + 1 if max_steps is None else max_steps,
         solver_state=solver_state,
         event=_events(scene, t0, settle),
         throw=False,

@@ -1,4 +1,5 @@
-r"""Park's implicit method (fixed step) with a block-diagonal Newton iteration.
+r"""Park's implicit method (fixed or adaptive step, and BDF2) with a block-diagonal Newton
+iteration.
 
 Park (1975) averages BDF2 and BDF3 and applies the formula to both the poses and the
 velocities (numerics.md §1.1):
@@ -36,8 +37,18 @@ fast (contact) modes.
   length at the circumradius (m). When ``theta_k > 0.9`` the iteration takes half the step
   instead (the contact and stick/slip switches make it cycle between two iterates with
   ``theta = 1``, and the half step lands between them) and goes on. Failure: ``max_iters``
-  iterations without convergence. In this fixed-step version a failed step is accepted,
-  counted and flagged with :data:`NEWTON`; the adaptive version will reject it instead.
+  iterations without convergence. With a constant step a failed step is accepted,
+  counted and flagged with :data:`NEWTON`; with an adaptive controller its error estimate
+  is ``inf`` and the controller rejects it.
+- **Adaptive step** (numerics.md §1.2): the Milne estimate ``E = (y_{n+1} - y^P)/11`` of
+  ``q`` and ``v`` (corrector error ``h^3 y'''/10``, predictor error ``-h^3 y'''``) is the
+  ``y_error`` of every step, for a diffrax controller (error order 3); when the step
+  changes from ``h`` to ``r h`` the history is resampled on the quadratic through the three
+  stored points (:func:`resample_history`).
+- **BDF2** (``method="bdf2"``): the same machinery with ``v_{n+1} = (3 q_{n+1} - 4 q_n +
+  q_{n-1})/(2h)`` and ``a_{n+1}`` from ``v`` likewise (``a1 = 3/2``, ``a0 = 9/4``); local
+  error ``2 h^3 y'''/9``, so ``E = 2 (y_{n+1} - y^P)/11``. Twice Park's error constant and
+  more numerical damping: a reference for comparisons.
 - **Start:** a Taylor history at ``t0`` with ``a_0 = M^{-1} F(q_0, v_0)``:
   ``q_{-j} = q_0 - j h v_0 + (j h)^2 a_0 / 2``, ``v_{-j} = v_0 - j h a_0`` (numerics.md §1.2).
 
@@ -72,13 +83,18 @@ __all__ = [
     "park_residual",
     "park_state",
     "park_solve",
+    "resample_history",
 ]
 
 NEWTON = Status.NEWTON
-"""Status bit: a Newton iteration of a step did not converge (the step was accepted)."""
+"""Status bit: a Newton iteration of a step did not converge (the step was accepted: constant
+step only; an adaptive controller rejects such steps)."""
 
 A1 = 5.0 / 3.0
 A0 = 25.0 / 9.0
+Method = Literal["park", "bdf2"]
+_A1 = {"park": A1, "bdf2": 1.5}  # a1 of each method; a0 = a1^2
+_MILNE = {"park": 1.0 / 11.0, "bdf2": 2.0 / 11.0}  # E = _MILNE (y_{n+1} - y^P)
 _THETA_MAX = 0.9  # above: the iteration is too slow or cycling; take a half step
 _FLOOR = 1e-3  # increments below this fraction of kappa count as converged (round-off)
 JacobianKind = Literal["block", "none", "dense"]
@@ -91,7 +107,9 @@ class ParkState(eqx.Module):
     ``q_{n-1}``, ``q_{n-2}``, ``v_{n-1}``, ``v_{n-2}`` (poses m, m, rad; velocities m/s, rad/s);
     `h` the step (s) the history is spaced at (the adaptive version resamples the history
     when the step changes); `iters` Newton iterations of the last step; `total_iters` all
-    iterations so far; `failed` steps whose iteration did not converge (accepted anyway).
+    iterations so far; `failed` steps whose iteration did not converge (accepted anyway, in
+    fixed-step mode); `steps` accepted steps (a rejected step leaves the state unchanged,
+    so ``num_steps - steps`` of a diffrax solve is the number of rejected steps).
     """
 
     contacts: ContactState
@@ -103,6 +121,7 @@ class ParkState(eqx.Module):
     iters: Int[Array, ""]
     total_iters: Int[Array, ""]
     failed: Int[Array, ""]
+    steps: Int[Array, ""]
 
     @property
     def flags(self):
@@ -212,24 +231,72 @@ def _mass(scene: Scene) -> Float[Array, "grains 3"]:
 
 
 class _History(eqx.Module):
-    """The known part of one step: ``hq``, ``hv`` ``(grains, 3)``, the predictor and ``h``."""
+    """The known part of one step: ``hq``, ``hv`` ``(grains, 3)``, the predictors of ``q``
+    and ``v``, ``h`` and the method's ``a1`` (``a0 = a1^2``)."""
 
     hq: Float[Array, "grains 3"]
     hv: Float[Array, "grains 3"]
     q_pred: Float[Array, "grains 3"]
     h: Float[Array, ""]
+    v_pred: Float[Array, "grains 3"] | None = None
+    a1: float = eqx.field(static=True, default=A1)
+
+    @property
+    def a0(self) -> float:
+        return self.a1**2
 
     def velocity(self, q):
-        return (A1 / self.h) * q + self.hq
+        return (self.a1 / self.h) * q + self.hq
 
     def acceleration(self, q):
-        return (A0 / self.h**2) * q + (A1 / self.h) * self.hq + self.hv
+        return (self.a0 / self.h**2) * q + (self.a1 / self.h) * self.hq + self.hv
 
 
-def _history(q0, v0, st: ParkState, h) -> _History:
-    hq = -(15.0 * q0 - 6.0 * st.q1 + st.q2) / (6.0 * h)
-    hv = -(15.0 * v0 - 6.0 * st.v1 + st.v2) / (6.0 * h)
-    return _History(hq, hv, 3.0 * q0 - 3.0 * st.q1 + st.q2, h)
+def _known_part(y0, y1, y2, h, method: Method):
+    """The history term ``hy`` of ``y' = (a1/h) y_{n+1} + hy`` ``(grains, 3)``."""
+    if method == "bdf2":
+        return -(4.0 * y0 - y1) / (2.0 * h)
+    return -(15.0 * y0 - 6.0 * y1 + y2) / (6.0 * h)
+
+
+def _history(q0, v0, st: ParkState, h, method: Method = "park") -> _History:
+    """The known part of a step of ``h`` (s) from ``(q0, v0)`` and the history of ``st``
+    (spaced at ``h``: resample it first, :func:`resample_history`)."""
+    hq = _known_part(q0, st.q1, st.q2, h, method)
+    hv = _known_part(v0, st.v1, st.v2, h, method)
+    pred = lambda y0, y1, y2: 3.0 * y0 - 3.0 * y1 + y2
+    return _History(
+        hq, hv, pred(q0, st.q1, st.q2), h, pred(v0, st.v1, st.v2), _A1[method]
+    )  # fmt: skip
+
+
+def resample_history(y0, y1, y2, r):
+    """The history ``(y_{n-1}, y_{n-2})`` respaced from step ``h`` to ``r h``: values at
+    ``tau = -r`` and ``-2 r`` of the quadratic through ``y_n, y_{n-1}, y_{n-2}`` (``tau =
+    (t - t_n)/h``; numerics.md §1.2):
+
+    .. math::  y(\tau) = y_n + \tau (3y_n - 4y_{n-1} + y_{n-2})/2
+               + \tau^2 (y_n - 2y_{n-1} + y_{n-2})/2
+
+    Any array shapes (broadcast with ``r``); exact for quadratic trajectories."""
+    d1 = 0.5 * (3.0 * y0 - 4.0 * y1 + y2)
+    d2 = 0.5 * (y0 - 2.0 * y1 + y2)
+    at = lambda tau: y0 + tau * d1 + tau**2 * d2
+    return at(-r), at(-2.0 * r)
+
+
+def _respaced(q0, v0, st: ParkState, h) -> ParkState:
+    """``st`` with its history resampled to step ``h`` (s) when ``h != st.h`` (static
+    shapes: both branches are computed, one is selected)."""
+    r = h / st.h
+    change = h != st.h
+    q1, q2 = resample_history(q0, st.q1, st.q2, r)
+    v1, v2 = resample_history(v0, st.v1, st.v2, r)
+    pick = lambda new, old: jnp.where(change, new, old)
+    return dataclasses.replace(
+        st, q1=pick(q1, st.q1), q2=pick(q2, st.q2), v1=pick(v1, st.v1), v2=pick(v2, st.v2),
+        h=jnp.asarray(h, st.h.dtype),
+    )  # fmt: skip
 
 
 def park_residual(scene: Scene, fc: FrozenContacts, t1, q, hist: _History):
@@ -248,7 +315,7 @@ def taylor_history(scene: Scene, t0, q0, v0, cs: ContactState, h) -> ParkState:
     (q1, v1), (q2, v2) = back(1.0), back(2.0)
     zero = jnp.zeros((), jnp.int32)
     h = jnp.asarray(h, q0.dtype)
-    return ParkState(cs, q1, q2, v1, v2, h, zero, zero, zero)
+    return ParkState(cs, q1, q2, v1, v2, h, zero, zero, zero, zero)
 
 
 # --- iteration matrices -------------------------------------------------------------------
@@ -285,18 +352,19 @@ def _contact_blocks(scene: Scene, fc: FrozenContacts, q_all, v_all, h):
 
 
 def block_matrix(scene: Scene, fc: FrozenContacts, t1, q, hist: _History):
-    """Per-grain blocks ``G_i = M_i a0/h^2 - (a1/h) C_ii - K_ii`` ``(grains, 3, 3)``."""
+    """Per-grain blocks ``G_i = M_i a0/h^2 - (a1/h) C_ii - K_ii`` ``(grains, 3, 3)`` (the
+    method's ``a1``, ``a0`` from `hist`)."""
     q_all, v_all = all_bodies(scene, t1, q, hist.velocity(q))
     k, c = _contact_blocks(scene, fc, q_all, v_all, hist.h)
     g = scene.n_grains
-    m = jax.vmap(jnp.diag)(_mass(scene)) * (A0 / hist.h**2)
-    return m - (A1 / hist.h) * c[:g] - k[:g]
+    m = jax.vmap(jnp.diag)(_mass(scene)) * (hist.a0 / hist.h**2)
+    return m - (hist.a1 / hist.h) * c[:g] - k[:g]
 
 
 def _increment(kind: JacobianKind, scene, fc, t1, q, hist, r):
     """The Newton increment ``-G^{-1} R`` ``(grains, 3)`` for the chosen iteration matrix."""
     if kind == "none":
-        return -r / (_mass(scene) * (A0 / hist.h**2))
+        return -r / (_mass(scene) * (hist.a0 / hist.h**2))
     if kind == "block":
         g = jax.lax.stop_gradient(block_matrix(scene, fc, t1, q, hist))
         return -jnp.linalg.solve(g, r[..., None])[..., 0]
@@ -329,27 +397,47 @@ def _scaled_norm(scene: Scene, dq, q, atol, rtol):
 
 
 class Park(diffrax.AbstractSolver):
-    """Park's implicit method for the grain equations, as a diffrax solver (fixed step).
+    """Park's implicit method for the grain equations, as a diffrax solver (fixed or
+    adaptive step).
 
     ``args`` of the solve is the :class:`Scene`; ``y`` a :class:`Kin`; the solver state a
     :class:`ParkState` (contact state, history, Newton counters): build it with
     :meth:`init` (diffrax does when no ``solver_state`` is passed), :func:`park_state` or
-    run through :func:`park_solve`. Use with ``diffrax.ConstantStepSize``.
+    run through :func:`park_solve`.
 
-    **Fields** (static): `jacobian` ``"block"`` | ``"none"`` | ``"dense"``; `max_iters`
-    (default 8); `kappa` the stop tolerance on the estimated iteration error (0.05);
-    `unroll`: iterate a fixed ``max_iters`` times with ``lax.scan`` (masked after
-    convergence) so reverse-mode gradients work, instead of a ``lax.while_loop``;
+    **Step control.** With ``diffrax.ConstantStepSize`` every step is accepted (a Newton
+    failure is flagged with :data:`NEWTON`). Every step also returns the Milne error
+    estimate ``E = (y_{n+1} - y^P)/11`` of ``q`` and ``v`` (``2/11`` for BDF2) as
+    ``y_error`` (a :class:`Kin` with status 0), ``inf`` when the Newton iteration failed,
+    so that e.g. ``diffrax.PIDController(rtol, atol, pcoeff=0.3, icoeff=0.3)`` controls the
+    step (error order 3: ``h ~ err^(-1/3)``) and rejects failed steps (diffrax then keeps the
+    old solver state and retries smaller). When the step changes the history is resampled
+    (:func:`resample_history`), with static shapes and no restart. Poses (m, m, rad) and
+    velocities (m/s, m/s, rad/s) enter the controller's norm as they are.
+
+    **Methods** (`method`, static): ``"park"`` (default) ``v_{n+1} = (10 q_{n+1} - 15 q_n +
+    6 q_{n-1} - q_{n-2})/(6h)``, ``a1 = 5/3``, ``a0 = 25/9``, local error ``h^3 y'''/10``;
+    ``"bdf2"`` ``v_{n+1} = (3 q_{n+1} - 4 q_n + q_{n-1})/(2h)`` (``a`` from ``v`` likewise),
+    ``a1 = 3/2``, ``a0 = 9/4``, local error ``2 h^3 y'''/9`` (its derivative formula errs by
+    ``-h^2 y'''/3`` against Park's ``-h^2 y'''/6``) and more numerical damping; both order 2,
+    A-stable, same predictor, Newton iteration and start.
+
+    **Fields** (static): `method` ``"park"`` | ``"bdf2"``; `jacobian` ``"block"`` |
+    ``"none"`` | ``"dense"``; `max_iters` (default 8); `kappa` the stop tolerance on the
+    estimated iteration error (0.05); `unroll`: iterate a fixed ``max_iters`` times with
+    ``lax.scan`` (masked after convergence) so reverse-mode gradients work, instead of a
+    ``lax.while_loop``;
     `depth_mask`: a listed contact acts only while ``Delta > 0`` (always so when tension is
     not clipped). Off by default: the dashpot makes the force jump from 0 to ``mu dDelta``
     at ``Delta = 0`` and Newton then cycles between the two sides; without the mask the
     clipped law ``max(0, c Delta + mu dDelta)`` is continuous.
 
-    **Fields** (traced): `atol` (m, default 1e-7) and `rtol` (1e-7), the scale of the error
-    norm.
+    **Fields** (traced): `atol` (m, default 1e-7) and `rtol` (1e-7), the scale of the Newton
+    stop test's norm (not the step controller's tolerances).
     """
 
     jacobian: JacobianKind = eqx.field(static=True, default="block")
+    method: Method = eqx.field(static=True, default="park")
     max_iters: int = eqx.field(static=True, default=8)
     kappa: float = eqx.field(static=True, default=0.05)
     atol: Float[Array, ""] = eqx.field(default=1e-7, converter=jnp.asarray)
@@ -361,6 +449,8 @@ class Park(diffrax.AbstractSolver):
     interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
 
     def __check_init__(self):
+        if self.method not in ("park", "bdf2"):
+            raise ValueError(f"Park.method must be 'park' or 'bdf2'; got {self.method!r}")
         if self.jacobian not in ("block", "none", "dense"):
             raise ValueError(
                 f"Park.jacobian must be 'block', 'none' or 'dense'; got {self.jacobian!r}"
@@ -372,6 +462,11 @@ class Park(diffrax.AbstractSolver):
 
     def order(self, terms):
         return 2
+
+    def error_order(self, terms):
+        """The local order of the Milne estimate (``h^3``): the controller scales the step
+        by ``err^(-1/3)``."""
+        return 3
 
     def init(self, terms, t0, t1, y0: Kin, args) -> ParkState:
         return taylor_history(args, t0, y0.q, y0.v, init_contacts(args, y0.q), t1 - t0)
@@ -392,9 +487,10 @@ class Park(diffrax.AbstractSolver):
                 f"{type(solver_state).__name__}: use park_solve(...) or "
                 "jb.solve(scene, park_state(scene, state, dt), ..., solver=Park())"
             )
-        scene, st = args, solver_state
-        h = t1 - t0  # the adaptive version resamples the history here when h != st.h
-        hist = _history(y0.q, y0.v, st, h)
+        scene = args
+        h = t1 - t0
+        st = _respaced(y0.q, y0.v, solver_state, h)
+        hist = _history(y0.q, y0.v, st, h, self.method)
         q_all, _ = all_bodies(scene, t1, hist.q_pred, y0.v)
         fc, cs = freeze_contacts(scene, q_all, st.contacts, self.depth_mask)
         it = self._iterate(scene, fc, t1, hist)
@@ -406,9 +502,17 @@ class Park(diffrax.AbstractSolver):
         y1 = Kin(it.q, v1, status)
         new = ParkState(
             cs, y0.q, st.q1, y0.v, st.v1, jnp.asarray(h, y0.q.dtype), it.k,
-            st.total_iters + it.k, st.failed + failed.astype(jnp.int32),
+            st.total_iters + it.k, st.failed + failed.astype(jnp.int32), st.steps + 1,
         )  # fmt: skip
-        return y1, None, dict(y0=y0, y1=y1), new, diffrax.RESULTS.successful
+        y_error = self._error(hist, y1, failed)
+        return y1, y_error, dict(y0=y0, y1=y1), new, diffrax.RESULTS.successful
+
+    def _error(self, hist: _History, y1: Kin, failed) -> Kin:
+        """Milne's estimate of the local error of ``q`` and ``v`` (``inf`` after a failed
+        Newton iteration), a :class:`Kin` with status 0."""
+        c = _MILNE[self.method]
+        est = lambda y, pred: jnp.where(failed, jnp.inf, c * (y - pred))
+        return Kin(est(y1.q, hist.q_pred), est(y1.v, hist.v_pred), jnp.zeros_like(y1.status))
 
     def func(self, terms, t0, y0: Kin, args):
         return terms.vf(t0, y0, args)
@@ -473,6 +577,8 @@ def park_solve(
     solver: Park | None = None,
     n_saves: int = 0,
     adjoint: diffrax.AbstractAdjoint | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    max_steps: int | None = None,
 ):
     """Integrate ``n_steps`` fixed Park steps of ``dt`` (s) from ``state`` (a :class:`State`
     whose contacts are a :class:`ContactState`, started with a Taylor history, or a
@@ -480,6 +586,11 @@ def park_solve(
 
     Like :func:`jaxballast.solve`, but a Newton failure (status bit :data:`NEWTON`) does not
     stop the solve; only overflow and non-finite states do.
+
+    With an adaptive `stepsize_controller` (e.g. ``diffrax.PIDController(rtol=1e-4,
+    atol=1e-6, pcoeff=0.3, icoeff=0.3)``) the solve runs to ``t0 + n_steps dt`` starting
+    with step ``dt``, in at most `max_steps` steps, accepted and rejected (default
+    ``n_steps + 1``); ``solution.steps`` counts both, ``park.steps`` the accepted ones.
 
     **Returns:** ``(solution, park)``: a :class:`Solution` (its ``final.contacts`` is the
     plain :class:`ContactState`) and the final :class:`ParkState` (history and counters).
@@ -495,7 +606,10 @@ def park_solve(
         diffrax.ODETerm(_vector_field), solver, state.t, state.t + n_steps * dt, dt,
         Kin(state.q, state.v, jnp.zeros((), state.q.dtype)), args=scene,
         saveat=_saveat(state.t, dt, n_steps, n_saves),
-        stepsize_controller=diffrax.ConstantStepSize(), max_steps=n_steps + 1,
+        stepsize_controller=(
+            diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
+        ),
+        max_steps=n_steps + 1 if max_steps is None else max_steps,
         solver_state=solver.wrap_contacts(scene, state, dt), event=diffrax.Event(stop),
         throw=False, adjoint=adjoint,
     )  # fmt: skip

@@ -1,5 +1,8 @@
 """Scene builders shared by the CLI, tests, benchmarks and notebooks."""
 
-from ._fill import FillSpec as FillSpec, fill as fill, fill_scene as fill_scene, place_above as place_above
+from ._fill import FillSpec as FillSpec
+from ._fill import fill as fill
+from ._fill import fill_scene as fill_scene
+from ._fill import place_above as place_above
 
 __all__ = ["FillSpec", "fill_scene", "fill", "place_above"]
