@@ -5,6 +5,7 @@ Every scene has 3 grains (vertex capacity 8) in the same box, so the jitted runn
 once per solver. Units: m, kg per m thickness, s.
 """
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -23,10 +24,12 @@ from jaxballast.integrators._park import (
     park_residual,
     park_solve,
     park_state,
+    resample_history,
 )
 
 WIDTH = 0.2  # inner width of the box (m)
 N_SAVE = 256  # poses kept by the runner
+TOLS = (1e-3, 1e-4, 1e-5, 1e-6)  # relative tolerances of the adaptive test
 
 
 def _scene(polys, **params):
@@ -113,10 +116,11 @@ def _oscillator(t, k_c, beta, d0, g=9.81):
     return d_eq + a * np.exp(-zeta * w * t) * (np.cos(wd * t) + zeta * w / wd * np.sin(wd * t))
 
 
-def test_order_two_park_one_explicit():
+def test_order_two_park_bdf2_one_explicit():
     """Three squares pressed into the floor oscillate (k_c = 200 rad/s, beta = 0.1, default
     physics: friction and clipping never act). Log-log slope of the largest error over
-    1.3 periods against the step: 2 for Park, 1 for semi-implicit Euler."""
+    1.3 periods against the step: 2 for Park and BDF2, 1 for semi-implicit Euler; Park's
+    error constant (local error h^3 y'''/10) is below BDF2's (2 h^3 y'''/9)."""
     k_c, beta, width, duration = 200.0, 0.1, 0.04, 0.03
     d_eq = 9.81 / (2.0 * k_c**2)
     d0 = d_eq * np.array([1.3, 1.5, 1.7])
@@ -124,7 +128,12 @@ def test_order_two_park_one_explicit():
     scene, q0 = _scene(polys, k_c=k_c, beta=beta)
     steps = np.array([32, 64, 128, 256])
     errors = {}
-    for name, solver in (("park", Park()), ("explicit", jb.SemiImplicitEuler())):
+    solvers = (
+        ("park", Park()),
+        ("bdf2", Park(method="bdf2")),
+        ("explicit", jb.SemiImplicitEuler()),
+    )
+    for name, solver in solvers:
         errs = []
         for n in steps:
             dt = duration / n
@@ -138,6 +147,8 @@ def test_order_two_park_one_explicit():
         errors[name] = np.array(errs)
     slope = lambda e: np.polyfit(np.log(duration / steps), np.log(e), 1)[0]
     assert slope(errors["park"]) == pytest.approx(2.0, abs=0.3), errors
+    assert slope(errors["bdf2"]) == pytest.approx(2.0, abs=0.3), errors
+    assert np.all(errors["park"] < 0.7 * errors["bdf2"]), errors
     assert slope(errors["explicit"]) == pytest.approx(1.0, abs=0.3), errors
     assert errors["park"][-1] < 1e-3 and errors["park"][-1] < 0.05 * errors["explicit"][-1]
 
@@ -308,4 +319,92 @@ def test_options_are_checked():
         Park(jacobian="full")
     with pytest.raises(ValueError, match="max_iters"):
         Park(max_iters=0)
+    with pytest.raises(ValueError, match="method"):
+        Park(method="bdf3")
     assert NEWTON not in (Status.OVERFLOW, Status.NONFINITE) and NEWTON & 3 == 0
+
+
+def test_bdf2_damps_an_undamped_oscillation_more():
+    """beta = 0: the squares' bounce on the floor (omega = sqrt(2) k_c, h omega = 0.28) keeps
+    its amplitude exactly; after 10 periods both methods have damped it numerically, BDF2
+    more than Park."""
+    k_c, width, dt, n = 200.0, 0.04, 1e-3, 220
+    d_eq = 9.81 / (2.0 * k_c**2)
+    d0 = d_eq * np.array([1.3, 1.5, 1.7])
+    polys = [_square(x, -d, width) for x, d in zip((0.04, 0.1, 0.16), d0, strict=True)]
+    scene, q0 = _scene(polys, k_c=k_c, beta=0.0)
+    period = 2.0 * np.pi / (np.sqrt(2.0) * k_c)
+    last = int(np.ceil(period / dt))
+    kept = {}
+    for name, solver in (("park", Park()), ("bdf2", Park(method="bdf2"))):
+        y, _, saved, stride, _ = _run(solver, scene, q0, jnp.zeros_like(q0), n, dt)
+        assert stride == 1 and int(y.status) == 0
+        depth = 0.5 * width - np.asarray(saved)[n - last : n, :, 1]
+        kept[name] = np.max(np.abs(depth - d_eq), axis=0) / (d0 - d_eq)  # amplitude kept
+    # measured: Park keeps 0.991 of the amplitude, BDF2 0.762
+    assert np.all((kept["park"] > 0.97) & (kept["park"] < 1.0)), kept
+    assert np.all((kept["bdf2"] > 0.5) & (kept["bdf2"] < 0.9)), kept
+
+
+# --- adaptive step ----------------------------------------------------------------------------
+
+
+def test_resampling_is_exact_for_a_quadratic():
+    """History points of y(t) = a + b t + c t^2 at t = 0, -h, -2h respaced to r h give the
+    values at -r h and -2 r h (to round-off); r = 1 returns the points."""
+    rng = np.random.default_rng(0)
+    a, b, c = (rng.normal(size=(3, 3)) for _ in range(3))
+    h = 1e-3
+    y = lambda t: a + b * t + c * t**2
+    for r in (0.2, 0.5, 1.0, 1.7, 2.0):
+        y1, y2 = resample_history(y(0.0), y(-h), y(-2 * h), r)
+        np.testing.assert_allclose(y1, y(-r * h), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(y2, y(-2 * r * h), rtol=0, atol=1e-14)
+    y1, y2 = resample_history(y(0.0), y(-h), y(-2 * h), 1.0)
+    np.testing.assert_allclose(y1, y(-h), rtol=0, atol=1e-15)
+    # a cubic is not reproduced: the test can fail
+    cubic = lambda t: y(t) + 1e3 * t**3
+    y1, _ = resample_history(cubic(0.0), cubic(-h), cubic(-2 * h), 0.5)
+    assert np.max(np.abs(y1 - cubic(-0.5 * h))) > 1e-7
+
+
+def test_adaptive_park_runs_and_converges_with_tolerance():
+    """Three squares dropped 1 to 4 mm onto the floor bounce and settle (beta = 0.3, 40 ms).
+    With ``PIDController(rtol, atol = rtol/100)`` Park reaches the end, rejects some steps
+    (landings, bounces) and its error against a tight-tolerance run (rtol 1e-8) falls as the
+    tolerance is tightened (about fivefold a decade: the force jump at contact onsets,
+    not the smooth local error, limits it). ``dtmin`` with ``force_dtmin`` lets the step
+    over a contact onset (the force jumps when a contact is first listed) pass at tight
+    tolerances."""
+    polys = [_square(0.05, 0.002, 0.04), _square(0.1, 0.004, 0.03), _square(0.155, 0.001, 0.035)]
+    scene, q0 = _scene(polys, beta=0.3)
+    state = jb.initial_state(scene, q0)
+    duration, dt0 = 0.04, 1e-4
+    n = int(round(duration / dt0))
+    finals, counts = [], []
+    for tol in (*TOLS, 1e-8):  # the last: the reference
+        ctrl = diffrax.PIDController(
+            rtol=jnp.asarray(tol), atol=jnp.asarray(0.01 * tol), pcoeff=0.3, icoeff=0.3,
+            dtmin=jnp.asarray(1e-8), force_dtmin=True,
+        )  # fmt: skip
+        solver = Park(atol=0.01 * tol, rtol=0.01 * tol)  # Newton tolerances below the step's
+        sol, park = park_solve(
+            scene, state, n, dt0, solver=solver, stepsize_controller=ctrl, max_steps=8000
+        )
+        accepted = int(park.steps)
+        counts.append((accepted, int(sol.steps) - accepted))
+        assert float(sol.final.t) == pytest.approx(duration, abs=1e-12), counts
+        assert int(sol.status) == 0 and int(park.failed) == 0
+        finals.append(np.asarray(sol.final.q))
+        if tol == TOLS[1]:  # jb.solve takes the same controller and steps
+            via = jb.solve(
+                scene, state, n, dt0, solver=solver, stepsize_controller=ctrl, max_steps=8000
+            )
+            assert int(via.steps) == int(sol.steps)
+            np.testing.assert_allclose(via.final.q, sol.final.q, rtol=0, atol=1e-12)
+    errors = [float(np.max(np.abs(q - finals[-1]))) for q in finals[:-1]]
+    print("adaptive Park (accepted, rejected):", counts, "errors (m):", errors)
+    assert all(r > 0 for _, r in counts), counts  # the landings are caught
+    assert all(a1 > a0 for (a0, _), (a1, _) in zip(counts, counts[1:], strict=False)), counts
+    assert all(e1 < e0 for e0, e1 in zip(errors, errors[1:], strict=False)), errors
+    assert errors[-1] < 0.05 * errors[0] and errors[0] < 1e-4, errors  # 17 um at rtol 1e-3

@@ -93,7 +93,9 @@ step only; an adaptive controller rejects such steps)."""
 A1 = 5.0 / 3.0
 A0 = 25.0 / 9.0
 Method = Literal["park", "bdf2"]
-_A1 = {"park": A1, "bdf2": 1.5}  # a1 of each method; a0 = a1^2
+_A1 = {"park": A1, "bdf2": 1.5}  # a1 of each method
+_A0 = {"park": A0, "bdf2": 2.25}  # a0 = a1^2
+_SAME_STEP = 1e-10  # relative step change below which the history is kept (round-off)
 _MILNE = {"park": 1.0 / 11.0, "bdf2": 2.0 / 11.0}  # E = _MILNE (y_{n+1} - y^P)
 _THETA_MAX = 0.9  # above: the iteration is too slow or cycling; take a half step
 _FLOOR = 1e-3  # increments below this fraction of kappa count as converged (round-off)
@@ -240,10 +242,7 @@ class _History(eqx.Module):
     h: Float[Array, ""]
     v_pred: Float[Array, "grains 3"] | None = None
     a1: float = eqx.field(static=True, default=A1)
-
-    @property
-    def a0(self) -> float:
-        return self.a1**2
+    a0: float = eqx.field(static=True, default=A0)
 
     def velocity(self, q):
         return (self.a1 / self.h) * q + self.hq
@@ -266,7 +265,7 @@ def _history(q0, v0, st: ParkState, h, method: Method = "park") -> _History:
     hv = _known_part(v0, st.v1, st.v2, h, method)
     pred = lambda y0, y1, y2: 3.0 * y0 - 3.0 * y1 + y2
     return _History(
-        hq, hv, pred(q0, st.q1, st.q2), h, pred(v0, st.v1, st.v2), _A1[method]
+        hq, hv, pred(q0, st.q1, st.q2), h, pred(v0, st.v1, st.v2), _A1[method], _A0[method]
     )  # fmt: skip
 
 
@@ -286,10 +285,11 @@ def resample_history(y0, y1, y2, r):
 
 
 def _respaced(q0, v0, st: ParkState, h) -> ParkState:
-    """``st`` with its history resampled to step ``h`` (s) when ``h != st.h`` (static
-    shapes: both branches are computed, one is selected)."""
+    """``st`` with its history resampled to step ``h`` (s) when ``h != st.h`` beyond
+    round-off (relative 1e-10: a constant step ``t1 - t0`` varies by a few ulp), with static
+    shapes (both branches are computed, one is selected)."""
     r = h / st.h
-    change = h != st.h
+    change = jnp.abs(r - 1.0) > _SAME_STEP
     q1, q2 = resample_history(q0, st.q1, st.q2, r)
     v1, v2 = resample_history(v0, st.v1, st.v2, r)
     pick = lambda new, old: jnp.where(change, new, old)
@@ -413,7 +413,12 @@ class Park(diffrax.AbstractSolver):
     step (error order 3: ``h ~ err^(-1/3)``) and rejects failed steps (diffrax then keeps the
     old solver state and retries smaller). When the step changes the history is resampled
     (:func:`resample_history`), with static shapes and no restart. Poses (m, m, rad) and
-    velocities (m/s, m/s, rad/s) enter the controller's norm as they are.
+    velocities (m/s, m/s, rad/s) enter the controller's norm as they are. The force jumps
+    when a contact is first listed (to the dashpot's ``mu dDelta``), so the step over a
+    contact onset errs by ``O(h [a])`` and, at tight tolerances, must shrink below the
+    round-off limit of ``v = (a1/h) q + hq``: give the controller a ``dtmin`` with
+    ``force_dtmin=True`` (e.g. 1e-8 s), and Newton tolerances (`atol`, `rtol`) well below
+    the controller's.
 
     **Methods** (`method`, static): ``"park"`` (default) ``v_{n+1} = (10 q_{n+1} - 15 q_n +
     6 q_{n-1} - q_{n-2})/(6h)``, ``a1 = 5/3``, ``a0 = 25/9``, local error ``h^3 y'''/10``;
@@ -509,9 +514,10 @@ class Park(diffrax.AbstractSolver):
 
     def _error(self, hist: _History, y1: Kin, failed) -> Kin:
         """Milne's estimate of the local error of ``q`` and ``v`` (``inf`` after a failed
-        Newton iteration), a :class:`Kin` with status 0."""
+        Newton iteration or a non-finite result), a :class:`Kin` with status 0."""
         c = _MILNE[self.method]
-        est = lambda y, pred: jnp.where(failed, jnp.inf, c * (y - pred))
+        bad = failed | ~(jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.v)))
+        est = lambda y, pred: jnp.where(bad, jnp.inf, c * (y - pred))
         return Kin(est(y1.q, hist.q_pred), est(y1.v, hist.v_pred), jnp.zeros_like(y1.status))
 
     def func(self, terms, t0, y0: Kin, args):
