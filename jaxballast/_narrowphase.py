@@ -95,6 +95,16 @@ class VertexHits(eqx.Module):
     ratio: Float[Array, "... V"]
     deep: Bool[Array, "... V"]
 
+    def masked(self, keep: Bool[Array, "..."]) -> VertexHits:
+        """The hits with the entries where ``keep`` is False made inactive and zeroed."""
+        return VertexHits(
+            active=self.active & keep,
+            edge=jnp.where(keep, self.edge, 0),
+            depth=jnp.where(keep, self.depth, 0.0),
+            ratio=jnp.where(keep, self.ratio, 0.0),
+            deep=self.deep & keep,
+        )
+
 
 def _cross(a, b):
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
@@ -185,15 +195,7 @@ def pair_hits(
         h1 = vertex_hits(wj, wi, config)
         return jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), h0, h1)
 
-    hits = jax.vmap(one)(idx[:, 0], idx[:, 1])
-    keep = mask[:, None, None]
-    return VertexHits(
-        active=hits.active & keep,
-        edge=jnp.where(keep, hits.edge, 0),
-        depth=jnp.where(keep, hits.depth, 0.0),
-        ratio=jnp.where(keep, hits.ratio, 0.0),
-        deep=hits.deep & keep,
-    )
+    return jax.vmap(one)(idx[:, 0], idx[:, 1]).masked(mask[:, None, None])
 
 
 # --- the compacted path: only vertices that can be inside the other body get the edge test ---
@@ -251,14 +253,7 @@ def candidate_hits(
         one = lambda x, b_a, ok, rows: _vertex_hit(x, b_a, ok, _from_table(rows), config)
         return jax.vmap(one)(x, b_a, valid_a, table[other])  # one gather of (k, V, 15) rows
 
-    hits = _in_blocks(block, (owner, other, vertex, valid))
-    return VertexHits(
-        active=hits.active & valid,
-        edge=jnp.where(valid, hits.edge, 0),
-        depth=jnp.where(valid, hits.depth, 0.0),
-        ratio=jnp.where(valid, hits.ratio, 0.0),
-        deep=hits.deep & valid,
-    )
+    return _in_blocks(block, (owner, other, vertex, valid)).masked(valid)
 
 
 def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 15"]:
