@@ -18,6 +18,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._broadphase import Pairs, cell_list_pairs
 from ._forces import ContactForces, contact_forces
+from ._geometry import rotation
 from ._narrowphase import (
     WorldShapes,
     bounding_boxes,
@@ -155,10 +156,7 @@ def all_pairs(scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState):
     grains = jnp.repeat(jnp.arange(g), nb)
     bounds = jnp.tile(jnp.arange(g, g + nb), g)
     shapes = scene.shapes
-    rho = shapes.rho[g:]
-    c, s = jnp.cos, jnp.sin
-    rot = jax.vmap(lambda phi: jnp.array([[c(phi), -s(phi)], [s(phi), c(phi)]]))
-    pts = jnp.einsum("bij,bvj->bvi", rot(q_all[g:, 2]), rho) + q_all[g:, None, :2]
+    pts = jnp.einsum("bij,bvj->bvi", rotation(q_all[g:, 2]), shapes.rho[g:]) + q_all[g:, None, :2]
     valid = shapes.vmask[g:, :, None]
     lo = jnp.min(jnp.where(valid, pts, jnp.inf), axis=1)
     hi = jnp.max(jnp.where(valid, pts, -jnp.inf), axis=1)
