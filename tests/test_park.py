@@ -153,30 +153,8 @@ def test_order_two_park_bdf2_one_explicit():
     assert errors["park"][-1] < 1e-3 and errors["park"][-1] < 0.05 * errors["explicit"][-1]
 
 
-# --- stiff contacts --------------------------------------------------------------------------
-
-
-def test_stiff_contacts_park_bounded_explicit_diverges():
-    """k_c ten times the default, h k_c = 0.7 (about four times the explicit stable step):
-    semi-implicit Euler blows up, Park stays bounded and the grains settle in the box."""
-    k_c = 20000.0
-    scene, q0 = _scene(_random_grains(), k_c=k_c)
-    dt = 0.7 / k_c
-    n = int(0.1 / dt)
-    assert dt > 3.0 * float(jb.stable_step(scene.params, scene.shapes, 3))
-    v0 = jnp.zeros_like(q0)
-    y, _, _, _, ke = _run(jb.SemiImplicitEuler(), scene, q0, v0, n, dt)
-    blown = ~np.isfinite(float(ke)) or float(ke) > 1e3 or int(y.status) & Status.NONFINITE
-    assert blown, float(ke)
-
-    y, state, _, _, ke = _run(Park(), scene, q0, v0, n, dt)
-    drop_energy = float(jnp.sum(scene.shapes.mass[:3])) * 9.81 * 0.03
-    assert float(ke) < drop_energy  # never more than falling 3 cm would give
-    assert float(kinetic_energy(scene, y.v)) < 1e-8  # settled
-    q = np.asarray(y.q)
-    assert np.all((q[:, 0] > 0) & (q[:, 0] < WIDTH) & (q[:, 1] > 0) & (q[:, 1] < 0.05))
-    assert int(y.status) & (Status.OVERFLOW | Status.NONFINITE) == 0
-    assert int(state.failed) <= 0.05 * n
+# --- Newton ---------------------------------------------------------------------------------
+# (stiff contacts: tests/test_hard_cases.py)
 
 
 def test_block_jacobian_beats_fixed_point():
