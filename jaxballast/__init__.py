@@ -46,6 +46,8 @@ from ._simulate import simulate as simulate
 from ._simulate import solve as solve
 from ._simulate import stable_step as stable_step
 from .integrators import SemiImplicitEuler as SemiImplicitEuler
+from .integrators import reference_simulate as reference_simulate
+from .integrators import reference_solve as reference_solve
 
 __version__ = "0.1.0"
 
@@ -56,5 +58,5 @@ __all__ = [
     "cell_list_pairs", "chamfer", "find_pairs", "generate_polygons", "initial_state",
     "make_scene", "mass_properties", "pack_shapes", "sieve_size", "simulate", "solve",
     "stable_step", "validate_polygon", "world_vertices", "contacts_of", "boundary_reactions",
-    "load", "load_series", "save", "save_series",
-]
+    "load", "load_series", "save", "save_series", "reference_solve", "reference_simulate",
+]  # fmt: skip

@@ -34,7 +34,8 @@ class Status:
     OVERFLOW = 1
     NONFINITE = 2
     NEWTON = 4  # an implicit step's Newton iteration did not converge (step accepted)
-    HARD = OVERFLOW | NONFINITE  # bits that stop a solve
+    SOLVER = 8  # the adaptive solver did not reach t_end: max_steps or step-size underflow
+    HARD = OVERFLOW | NONFINITE | SOLVER  # bits that stop a solve (the result is not valid)
 
 
 def boundary_state(scene: Scene, t) -> tuple[Float[Array, "B 3"], Float[Array, "B 3"]]:

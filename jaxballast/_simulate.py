@@ -81,7 +81,9 @@ class Solution(eqx.Module):
 
 
 def _vector_field(t, y: Kin, scene: Scene):
-    """``(v, a)`` without friction history, for diffrax's step-size initialisation only."""
+    """``(v, a)`` with the contacts found from scratch and no friction history: diffrax's
+    step-size initialisation, and the ODE of :func:`reference_solve` (exact there, since it
+    needs friction without history)."""
     cs = init_contacts(scene, y.q)
     load, _, _, _ = loads(scene, t, y.q, y.v, cs, jnp.zeros((), y.q.dtype))
     return Kin(y.v, accelerations(scene, load), jnp.zeros_like(y.status))
