@@ -45,7 +45,11 @@ from ._simulate import initial_state as initial_state
 from ._simulate import simulate as simulate
 from ._simulate import solve as solve
 from ._simulate import stable_step as stable_step
+from .integrators import Park as Park
+from .integrators import ParkState as ParkState
 from .integrators import SemiImplicitEuler as SemiImplicitEuler
+from .integrators import park_solve as park_solve
+from .integrators import park_state as park_state
 from .integrators import reference_simulate as reference_simulate
 from .integrators import reference_solve as reference_solve
 
@@ -59,4 +63,5 @@ __all__ = [
     "make_scene", "mass_properties", "pack_shapes", "sieve_size", "simulate", "solve",
     "stable_step", "validate_polygon", "world_vertices", "contacts_of", "boundary_reactions",
     "load", "load_series", "save", "save_series", "reference_solve", "reference_simulate",
+    "Park", "ParkState", "park_solve", "park_state",
 ]  # fmt: skip
