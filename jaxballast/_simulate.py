@@ -152,18 +152,17 @@ def _solve(
     subs = [diffrax.SubSaveAt(t1=True)] + ([diffrax.SubSaveAt(ts=ts)] if n_saves else [])
     saveat = diffrax.SaveAt(subs=subs, solver_state=True)
     meter = diffrax.TqdmProgressMeter(max(1, n_steps // 100)) if progress else None
+    controller, dt0 = fixed_grid(t0, dt, n_steps, stepsize_controller)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(_vector_field),
         solver,
         t0,
         t1,
-        dt,
+        dt0,
         Kin(state.q, state.v, jnp.zeros((), state.q.dtype)),
         args=scene,
         saveat=saveat,
-        stepsize_controller=(
-            diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
-        ),
+        stepsize_controller=controller,
         max_steps=n_steps + 1 if max_steps is None else max_steps,
         solver_state=solver_state,
         event=_events(scene, t0, settle),
@@ -188,6 +187,17 @@ def _solve(
         settled=settled,
         steps=sol.stats["num_steps"],
     )
+
+
+def fixed_grid(t0, dt, n_steps: int, controller=None):
+    """The step-size controller and ``dt0`` for ``diffrax.diffeqsolve``: `controller` with
+    first step ``dt`` when one is given, else ``diffrax.StepTo`` on the grid ``t0 + k dt``,
+    ``k = 0..n_steps``: exactly ``n_steps`` steps of ``dt``. (``ConstantStepSize`` adds
+    ``dt`` to ``t`` step by step, and the round-off can leave a last step of ~1e-16 s, which
+    an implicit method's history would be resampled to.)"""
+    if controller is not None:
+        return controller, dt
+    return diffrax.StepTo(ts=t0 + dt * jnp.arange(n_steps + 1, dtype=dt.dtype)), None
 
 
 def _save_steps(n_steps: int, n_saves: int) -> np.ndarray:

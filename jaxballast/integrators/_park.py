@@ -28,7 +28,11 @@ fast (contact) modes.
   derivatives of the contact loads on body i with respect to its own ``q_i`` and ``qdot_i``,
   cross terms dropped: block-Jacobi, linear convergence); ``"none"`` ``G = M a0/h^2``
   (fixed point); ``"dense"`` the full ``3N x 3N`` Jacobian (small N only). The fixed point
-  is the exact Park solution whatever ``G`` is; ``G`` is stop-gradiented.
+  is the exact Park solution whatever ``G`` is; ``G`` is stop-gradiented. By default
+  (`refresh` ``"step"``) ``G`` is built once per step at the predictor and reused by every
+  iteration (a chord iteration, as diffrax's ``VeryChord``): building the blocks (a
+  ``jacfwd`` per contact) costs far more than a residual; ``"iteration"`` rebuilds it at
+  every iterate.
 - **Stop test** (Hairer and Wanner, numerics.md §1.3): ``theta_k = |dq_k| / |dq_{k-1}|``;
   converged when ``eta_k |dq_k| <= kappa`` with ``eta_k = theta_k / (1 - theta_k)``, at the
   first iteration when ``|dq_0| <= kappa`` (no rate is carried over from the last step: a
@@ -98,8 +102,10 @@ _A0 = {"park": A0, "bdf2": 2.25}  # a0 = a1^2
 _SAME_STEP = 1e-10  # relative step change below which the history is kept (round-off)
 _MILNE = {"park": 1.0 / 11.0, "bdf2": 2.0 / 11.0}  # E = _MILNE (y_{n+1} - y^P)
 _THETA_MAX = 0.9  # above: the iteration is too slow or cycling; take a half step
+_REFRESH = 0.5  # refresh="step": rebuild the matrix after an iteration slower than this
 _FLOOR = 1e-3  # increments below this fraction of kappa count as converged (round-off)
 JacobianKind = Literal["block", "none", "dense"]
+Refresh = Literal["step", "iteration"]
 
 
 class ParkState(eqx.Module):
@@ -361,31 +367,48 @@ def block_matrix(scene: Scene, fc: FrozenContacts, t1, q, hist: _History):
     return m - (hist.a1 / hist.h) * c[:g] - k[:g]
 
 
-def _increment(kind: JacobianKind, scene, fc, t1, q, hist, r):
-    """The Newton increment ``-G^{-1} R`` ``(grains, 3)`` for the chosen iteration matrix."""
+def iteration_matrix(kind: JacobianKind, scene, fc, t1, q, hist):
+    """The iteration matrix at ``q``, ready to apply: ``None`` (``"none"``), the inverse
+    blocks ``G_i^{-1}`` ``(grains, 3, 3)`` (``"block"``) or the LU factors of the dense
+    ``3N x 3N`` Jacobian (``"dense"``). Stop-gradiented: it changes only the rate."""
+    if kind == "none":
+        return None
+    if kind == "block":
+        return jax.lax.stop_gradient(jnp.linalg.inv(block_matrix(scene, fc, t1, q, hist)))
+    fun = lambda x: park_residual(scene, fc, t1, x.reshape(q.shape), hist)[0].reshape(-1)
+    jac = jax.lax.stop_gradient(jax.jacfwd(fun)(q.reshape(-1)))
+    return jax.scipy.linalg.lu_factor(jac)
+
+
+def _apply(kind: JacobianKind, scene, hist, mat, r):
+    """The increment ``-G^{-1} R`` ``(grains, 3)`` for a matrix from :func:`iteration_matrix`."""
     if kind == "none":
         return -r / (_mass(scene) * (hist.a0 / hist.h**2))
     if kind == "block":
-        g = jax.lax.stop_gradient(block_matrix(scene, fc, t1, q, hist))
-        return -jnp.linalg.solve(g, r[..., None])[..., 0]
-    n = q.size
-    fun = lambda x: park_residual(scene, fc, t1, x.reshape(q.shape), hist)[0].reshape(-1)
-    jac = jax.lax.stop_gradient(jax.jacfwd(fun)(q.reshape(-1)))
-    return -jnp.linalg.solve(jac.reshape(n, n), r.reshape(-1)).reshape(q.shape)
+        return -jnp.einsum("gij,gj->gi", mat, r)
+    return -jax.scipy.linalg.lu_solve(mat, r.reshape(-1)).reshape(r.shape)
+
+
+def _increment(kind: JacobianKind, scene, fc, t1, q, hist, r):
+    """The Newton increment ``-G^{-1} R`` ``(grains, 3)`` with the matrix built at ``q``."""
+    return _apply(kind, scene, hist, iteration_matrix(kind, scene, fc, t1, q, hist), r)
 
 
 # --- the Newton iteration -----------------------------------------------------------------
 
 
 class _Newton(eqx.Module):
-    """Carry of the iteration: iterate `q`, norm of the last increment, count, flags and the
-    forces of the last residual evaluation."""
+    """Carry of the iteration: iterate `q`, norm of the last increment, count, flags, the
+    forces of the last residual evaluation, the iteration matrix in use (`refresh`
+    ``"step"``; see :func:`iteration_matrix`) and whether it is to be rebuilt."""
 
     q: Float[Array, "grains 3"]
     norm: Float[Array, ""]
     k: Int[Array, ""]
     done: Bool[Array, ""]
     cf: ContactForces
+    mat: object = None
+    stale: Bool[Array, ""] | None = None
 
 
 def _scaled_norm(scene: Scene, dq, q, atol, rtol):
@@ -431,7 +454,9 @@ class Park(diffrax.AbstractSolver):
     ``"none"`` | ``"dense"``; `max_iters` (default 8); `kappa` the stop tolerance on the
     estimated iteration error (0.05); `unroll`: iterate a fixed ``max_iters`` times with
     ``lax.scan`` (masked after convergence) so reverse-mode gradients work, instead of a
-    ``lax.while_loop``;
+    ``lax.while_loop``; `refresh`: ``"step"`` (default) builds the iteration matrix once per
+    step at the predictor, ``"iteration"`` at every iterate (fewer iterations after a
+    contact switch, each far dearer);
     `depth_mask`: a listed contact acts only while ``Delta > 0`` (always so when tension is
     not clipped). Off by default: the dashpot makes the force jump from 0 to ``mu dDelta``
     at ``Delta = 0`` and Newton then cycles between the two sides; without the mask the
@@ -448,6 +473,7 @@ class Park(diffrax.AbstractSolver):
     atol: Float[Array, ""] = eqx.field(default=1e-7, converter=jnp.asarray)
     rtol: Float[Array, ""] = eqx.field(default=1e-7, converter=jnp.asarray)
     unroll: bool = eqx.field(static=True, default=False)
+    refresh: Refresh = eqx.field(static=True, default="step")
     depth_mask: bool = eqx.field(static=True, default=False)
 
     term_structure: ClassVar = diffrax.AbstractTerm
@@ -460,6 +486,8 @@ class Park(diffrax.AbstractSolver):
             raise ValueError(
                 f"Park.jacobian must be 'block', 'none' or 'dense'; got {self.jacobian!r}"
             )
+        if self.refresh not in ("step", "iteration"):
+            raise ValueError(f"Park.refresh must be 'step' or 'iteration'; got {self.refresh!r}")
         if not (isinstance(self.max_iters, int) and self.max_iters >= 1):
             raise ValueError(f"Park.max_iters must be an integer >= 1; got {self.max_iters!r}")
         if not self.kappa > 0:
@@ -531,7 +559,11 @@ class Park(diffrax.AbstractSolver):
         shape = jax.eval_shape(lambda q: park_residual(scene, fc, t1, q, hist)[1], q0)
         cf0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
         f, t = jnp.zeros((), bool), jnp.ones((), q0.dtype)
-        start = _Newton(q0, t, jnp.zeros((), jnp.int32), f, cf0)
+        mat = None
+        if self.refresh == "step":
+            mat = iteration_matrix(self.jacobian, scene, fc, t1, q0, hist)
+        stale = f if mat is not None else None
+        start = _Newton(q0, t, jnp.zeros((), jnp.int32), f, cf0, mat, stale)
         body = lambda c: self._iteration(scene, fc, t1, hist, c)
         if not self.unroll:
             running = lambda c: ~c.done & (c.k < self.max_iters)
@@ -546,9 +578,17 @@ class Park(diffrax.AbstractSolver):
     def _iteration(self, scene, fc, t1, hist, c: _Newton) -> _Newton:
         """One Newton iteration, damped to half a step when the increment barely shrinks
         (``theta > 0.9``): contact and stick/slip switches make the plain iteration cycle
-        between two iterates, and the half step lands between them."""
+        between two iterates, and the half step lands between them. With `refresh`
+        ``"step"`` the matrix is rebuilt at the iterate after a slow iteration (``theta >
+        0.5``: typically a contact that closed after the predictor)."""
         r, cf = park_residual(scene, fc, t1, c.q, hist)
-        dq = _increment(self.jacobian, scene, fc, t1, c.q, hist, r)
+        mat = c.mat
+        if self.refresh == "iteration":
+            mat = iteration_matrix(self.jacobian, scene, fc, t1, c.q, hist)
+        elif c.mat is not None:
+            build = lambda q: iteration_matrix(self.jacobian, scene, fc, t1, q, hist)
+            mat = jax.lax.cond(c.stale, build, lambda q: c.mat, c.q)
+        dq = _apply(self.jacobian, scene, hist, mat, r)
         norm = _scaled_norm(scene, dq, c.q, self.atol, self.rtol)
         theta = norm / jnp.maximum(c.norm, jnp.finfo(norm.dtype).tiny)
         first = c.k == 0
@@ -556,7 +596,9 @@ class Park(diffrax.AbstractSolver):
         eta = jnp.where(first, 1.0, theta / jnp.maximum(1.0 - theta, 1e-300))
         done = (~slow & (eta * norm <= self.kappa)) | (norm <= _FLOOR * self.kappa)
         step = jnp.where(slow, 0.5, 1.0) * dq
-        return _Newton(c.q + step, norm, c.k + 1, done, cf)
+        stale = None if c.stale is None else ~first & (theta > _REFRESH)
+        kept = c.mat if self.refresh == "iteration" else mat
+        return _Newton(c.q + step, norm, c.k + 1, done, cf, kept, stale)
 
 
 # --- entry points -------------------------------------------------------------------------
@@ -601,20 +643,18 @@ def park_solve(
     **Returns:** ``(solution, park)``: a :class:`Solution` (its ``final.contacts`` is the
     plain :class:`ContactState`) and the final :class:`ParkState` (history and counters).
     """
-    from .._simulate import _vector_field
+    from .._simulate import _vector_field, fixed_grid
 
     solver = Park() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     dt = jnp.asarray(dt, state.q.dtype)
     hard = Status.OVERFLOW | Status.NONFINITE
     stop = lambda t, y, args, **kw: (y.status.astype(jnp.int32) & hard) > 0
+    controller, dt0 = fixed_grid(state.t, dt, n_steps, stepsize_controller)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_vector_field), solver, state.t, state.t + n_steps * dt, dt,
+        diffrax.ODETerm(_vector_field), solver, state.t, state.t + n_steps * dt, dt0,
         Kin(state.q, state.v, jnp.zeros((), state.q.dtype)), args=scene,
-        saveat=_saveat(state.t, dt, n_steps, n_saves),
-        stepsize_controller=(
-            diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
-        ),
+        saveat=_saveat(state.t, dt, n_steps, n_saves), stepsize_controller=controller,
         max_steps=n_steps + 1 if max_steps is None else max_steps,
         solver_state=solver.wrap_contacts(scene, state, dt), event=diffrax.Event(stop),
         throw=False, adjoint=adjoint,

@@ -50,6 +50,7 @@ def reference_solve(
     solver: diffrax.AbstractSolver | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
     dtmin=None,
+    dtmax=None,
 ):
     """Integrate from ``state`` to ``t_end`` (s) with an adaptive diffrax solver.
 
@@ -66,6 +67,10 @@ def reference_solve(
     - `solver`: any diffrax solver (default ``diffrax.Kvaerno5()``; e.g. ``Tsit5()``).
     - `adjoint`: default ``diffrax.RecursiveCheckpointAdjoint()``.
     - `dtmin`: smallest step (s), forced (``force_dtmin=True``) when given.
+    - `dtmax`: largest step (s); default ``1 / max k_c`` (at least two steps per contact
+      and, at the speeds of a fill, a move per step well inside the sensitivity zone:
+      without a cap a high-order step in free flight can put its stages past a thin wall,
+      where no force acts, and the grain tunnels through).
 
     **Returns:** ``(solution, stats)``: a :class:`jaxballast.Solution` (``settled`` False,
     ``steps`` accepted plus rejected; ``final.contacts`` a fresh :class:`ContactState` at the
@@ -73,11 +78,11 @@ def reference_solve(
     ``accepted``, ``rejected``, ``steps`` and ``result`` (the ``diffrax.RESULTS`` code, 0 =
     success). Pure: jit, vmap and differentiate it; check ``solution.status``.
     """
-    check_reference_args(scene, state, t_end, rtol, atol, dt0, n_saves, max_steps, dtmin)
+    check_reference_args(scene, state, t_end, rtol, atol, dt0, n_saves, max_steps, dtmin, dtmax)
     dtype = jnp.asarray(state.q).dtype
     arr = lambda x: None if x is None else jnp.asarray(x, dtype)
     return _reference_solve(
-        scene, state, arr(t_end), arr(rtol), arr(atol), arr(dt0), arr(dtmin),
+        scene, state, arr(t_end), arr(rtol), arr(atol), arr(dt0), arr(dtmin), arr(dtmax),
         n_saves=n_saves, max_steps=max_steps, solver=solver, adjoint=adjoint,
     )  # fmt: skip
 
@@ -94,6 +99,7 @@ def reference_simulate(
     max_steps: int = 200_000,
     solver: diffrax.AbstractSolver | None = None,
     dtmin: float | None = None,
+    dtmax: float | None = None,
     max_retries: int = 6,
     warn_depth: float = 0.5,
 ):
@@ -110,7 +116,8 @@ def reference_simulate(
         raise ValueError(f"max_retries must be an integer >= 0; got {max_retries!r}")
     kw = dict(rtol=rtol, atol=atol, dt0=dt0, n_saves=n_saves, max_steps=max_steps)
     for retry in range(max_retries + 1):
-        sol, stats = reference_solve(scene, state, t_end, solver=solver, dtmin=dtmin, **kw)
+        sol, stats = reference_solve(scene, state, t_end, solver=solver, dtmin=dtmin, dtmax=dtmax,
+                                     **kw)  # fmt: skip
         status = int(sol.status)
         if status & Status.OVERFLOW:
             scene, state = _grow(scene, state, sol.final.contacts.flags)
@@ -134,7 +141,9 @@ def _failure_message(sol, stats, max_steps: int) -> str:
     )
 
 
-def check_reference_args(scene, state, t_end, rtol, atol, dt0, n_saves, max_steps, dtmin):
+def check_reference_args(
+    scene, state, t_end, rtol, atol, dt0, n_saves, max_steps, dtmin, dtmax=None
+):
     """Raise ``ValueError`` on a friction law with history or a bad argument (concrete
     values only: traced ones pass through)."""
     if scene.config.friction not in FRICTION_LAWS:
@@ -153,7 +162,7 @@ def check_reference_args(scene, state, t_end, rtol, atol, dt0, n_saves, max_step
         raise ValueError(f"t_end must be a finite time (s); got {t_end!r}")
     if t0 is not None and t1 is not None and not t1 > t0:
         raise ValueError(f"t_end must be > state.t = {t0:g} s; got t_end = {t1:g} s")
-    for name, val in (("dt0", dt0), ("dtmin", dtmin)):
+    for name, val in (("dt0", dt0), ("dtmin", dtmin), ("dtmax", dtmax)):
         if val is not None:
             _check_positive(name, _concrete(val), " (s)")
     if not (isinstance(n_saves, int) and n_saves >= 0):
@@ -198,7 +207,7 @@ def _stop(t, y: Kin, args: Scene, **kwargs):
 
 
 @eqx.filter_jit
-def _reference_solve(scene, state, t_end, rtol, atol, dt0, dtmin, *, n_saves, max_steps,
+def _reference_solve(scene, state, t_end, rtol, atol, dt0, dtmin, dtmax, *, n_saves, max_steps,
                      solver, adjoint):  # fmt: skip
     from .._simulate import _vector_field
 
@@ -211,7 +220,7 @@ def _reference_solve(scene, state, t_end, rtol, atol, dt0, dtmin, *, n_saves, ma
         Kin(state.q, state.v, jnp.zeros((), state.q.dtype)),
         args=scene,
         saveat=_saveat(state.t, t_end, n_saves),
-        stepsize_controller=_controller(rtol, atol, dtmin),
+        stepsize_controller=_controller(rtol, atol, dtmin, _dtmax(scene, dtmax, rtol.dtype)),
         max_steps=max_steps,
         event=diffrax.Event(_stop),
         throw=False,
@@ -220,11 +229,19 @@ def _reference_solve(scene, state, t_end, rtol, atol, dt0, dtmin, *, n_saves, ma
     return _solution(scene, sol, n_saves), _stats(sol)
 
 
-def _controller(rtol, atol, dtmin) -> diffrax.PIDController:
-    """PI step control; the step is forced at `dtmin` (s) when one is given."""
+def _dtmax(scene: Scene, dtmax, dtype):
+    """The largest step (s): `dtmax`, or ``1 / max k_c``."""
+    if dtmax is not None:
+        return dtmax
+    return (1.0 / jnp.max(jnp.asarray(scene.params.k_c))).astype(dtype)
+
+
+def _controller(rtol, atol, dtmin, dtmax) -> diffrax.PIDController:
+    """PI step control up to `dtmax` (s); the step is forced at `dtmin` when one is given."""
     return diffrax.PIDController(
-        rtol, atol, pcoeff=0.3, icoeff=0.3, dtmin=dtmin, force_dtmin=dtmin is not None
-    )
+        rtol, atol, pcoeff=0.3, icoeff=0.3, dtmin=dtmin, dtmax=dtmax,
+        force_dtmin=dtmin is not None,
+    )  # fmt: skip
 
 
 def _saveat(t0, t_end, n_saves: int) -> diffrax.SaveAt:

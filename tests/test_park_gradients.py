@@ -1,0 +1,239 @@
+"""Gradients through a full implicit (Park) run: forward mode (``jax.jvp`` with
+``diffrax.ForwardMode``, Newton in a ``lax.while_loop``) and reverse mode (``jax.vjp`` with
+``diffrax.RecursiveCheckpointAdjoint(checkpoints)``, ``Park(unroll=True)``: the Newton
+iteration is a fixed-count ``lax.scan``), against central finite differences (numerics.md
+§4 "Validation").
+
+The run: three grains start 1 mm above the base of a box that vibrates vertically
+(``A sin 2 pi nu t``, Gamma = A (2 pi nu)^2 / g = 8), falling at ``v0``; 300 steps of
+0.1 ms (h k_c = 0.2): they land (about 10 ms), bounce and rock on the base through 3 cycles
+of 100 Hz. Parameters ``theta = (v0, k_c, beta, nu, A)`` (m/s, rad/s, 1, Hz, m); outputs:
+the final poses (9) and the mean centroid height over the last two cycles (saved at every
+step), the objective numerics.md §4 recommends.
+
+Newton tolerances are tight (atol 1e-13 m, rtol 0, kappa 0.01; max_iters 40, never reached):
+the Newton error of each step is then near round-off. Both AD and FD differentiate the map
+of the iterations actually taken (G is stop-gradiented); only near convergence is that the
+derivative of the exact Park solution (the tangents contract at the primal's rate), and
+only with the same iteration counts at ``theta +- h`` is the FD quotient free of the
+(non-smooth) jump of the Newton error between counts, which a loose tolerance (atol 1e-7)
+makes ~1e-7 m, i.e. an FD error of 1e-7/h. The same holds for the contact topology: the
+FD test checks the total iteration count and the final contact list at ``theta +- h``.
+Units: m, kg per m, s.
+
+Cost: the reverse programs dominate (the unrolled scan computes all 40 iterations of every
+step, each with the block build); the comparison with one checkpoint per step compiles a
+third program and is marked slow. Measured at load average ~9 on the 2 shared cores: 240 s
+without the slow test, 376 s with it (the idle machine was not available).
+"""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import random_convex_polygon
+
+import jaxballast as jb
+from jaxballast.integrators._park import Park, park_solve
+
+N_STEPS, DT = 300, 1e-4  # 30 ms
+THETA = np.array([0.05, 2000.0, 0.9, 100.0, 2e-4])  # v0, k_c, beta, nu, A
+NAMES = ("v0", "k_c", "beta", "nu", "A")
+LAST = 200  # saved states averaged: the last two cycles of 100 Hz
+# refresh="iteration": block Newton with the blocks rebuilt at every iterate. The default
+# chord iteration (blocks from the predictor) has the same fixed point, but a step that
+# converges in one or two chord iterations leaves its tangent less converged than its
+# primal: its FD errors here are ~1.2e-5 in k_c and beta (4e-6 with "iteration").
+TIGHT = dict(atol=1e-13, rtol=0.0, kappa=0.01, max_iters=40, refresh="iteration")
+GAP = 1e-3  # initial height of the grains' lowest vertices above the base (m)
+CHECKPOINTS = (16, N_STEPS + 1)  # few (memory ~ 16 states) and one per step
+
+
+def _base_scene():
+    """Three random convex grains (about 5 cm) 1 mm above the floor of a 0.2 m box whose
+    base (boundary 0) may vibrate vertically."""
+    rng = np.random.default_rng(3)
+    polys = []
+    for x in (0.04, 0.1, 0.16):
+        p = random_convex_polygon(rng, n_points=8, scale=0.025)
+        p = p - p.mean(0) + np.array([x, 0.0])
+        polys.append(p - np.array([0.0, p[:, 1].min() - GAP]))
+    box = jb.box_polygons(0.2, 0.2, 0.02)
+    plain, _ = jb.make_scene(polys, box, max_vertices=8)
+    motion = jb.Motion(plain.motion.pose0)
+    config = jb.PhysicsConfig(moving_boundaries=True)
+    return jb.make_scene(polys, box, max_vertices=8, motion=motion, config=config)
+
+
+SCENE, Q0 = _base_scene()
+
+
+def _setup(theta):
+    """The scene and initial state of ``theta = (v0, k_c, beta, nu, A)``."""
+    v0, k_c, beta, nu, amp = theta
+    scene = SCENE.with_params(k_c=k_c, beta=beta)
+    m = scene.motion
+    scene = eqx.tree_at(
+        lambda s: (s.motion.frequency, s.motion.amplitude),
+        scene,
+        (m.frequency.at[0].set(nu), m.amplitude.at[0, 1].set(amp)),
+    )
+    v = jnp.zeros_like(Q0).at[:, 1].set(-v0)
+    return scene, jb.initial_state(scene, Q0, v)
+
+
+def _outputs(sol):
+    """Final poses (9,) and the mean centroid height over the last `LAST` saves (m)."""
+    mean_height = jnp.mean(sol.q[-LAST:, :, 1])
+    return jnp.concatenate([sol.final.q.reshape(-1), mean_height[None]])
+
+
+def _run(theta, solver, adjoint):
+    scene, state = _setup(theta)
+    sol, park = park_solve(
+        scene, state, N_STEPS, DT, solver=solver, n_saves=N_STEPS, adjoint=adjoint
+    )
+    aux = dict(
+        iters=park.total_iters, failed=park.failed, status=sol.status,
+        edge=sol.final.contacts.edge,
+    )  # fmt: skip
+    return _outputs(sol), aux
+
+
+FORWARD = Park(**TIGHT)
+# the scan always computes max_iters iterations (masked after convergence); 16 is too few here
+# (some step needs more: 567 iterations instead of 571, and the dot test then fails at 2e-10)
+REVERSE = Park(unroll=True, **TIGHT)
+
+
+@jax.jit
+def _jvp(theta, tangents):
+    """Outputs, their tangents ``(T, 10)`` for tangents ``(T, 5)`` (vmapped jvp), aux."""
+    f = lambda th: _run(th, FORWARD, diffrax.ForwardMode())
+    one = lambda t: jax.jvp(f, (theta,), (t,), has_aux=True)
+    out, d_out, aux = jax.vmap(one)(tangents)
+    return out[0], d_out, jax.tree_util.tree_map(lambda a: a[0], aux)
+
+
+@jax.jit
+def _primal_batch(thetas):
+    """Outputs and aux of a batch of parameters ``(B, 5)`` (forward solver)."""
+    return jax.vmap(lambda th: _run(th, FORWARD, None))(thetas)
+
+
+def _vjp(checkpoints):
+    @jax.jit
+    def vjp(theta, cotangents):
+        """Outputs, cotangents ``(K, 5)`` pulled back from ``(K, 10)``, aux."""
+        adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
+        out, pull, aux = jax.vjp(lambda th: _run(th, REVERSE, adjoint), theta, has_aux=True)
+        return out, jax.vmap(lambda w: pull(w)[0])(cotangents), aux
+
+    return vjp
+
+
+_VJP = {c: _vjp(c) for c in CHECKPOINTS}
+N_OUT = 10
+RNG = np.random.default_rng(0)
+V_DOT = RNG.normal(size=(3, 5)) * THETA  # dot-test tangents (relative changes of theta)
+W_DOT = RNG.normal(size=(3, N_OUT))
+
+
+@pytest.fixture(scope="module")
+def derivatives():
+    """Forward mode: the Jacobian ``(10, 5)`` (one jvp per parameter) and ``J v`` for the
+    dot-test tangents; reverse mode (16 checkpoints): ``J^T w`` for the dot-test cotangents
+    and the gradient of the mean height; the primal outputs and aux of both."""
+    theta = jnp.asarray(THETA)
+    out, d_out, aux = _jvp(theta, jnp.concatenate([jnp.eye(5), jnp.asarray(V_DOT)]))
+    w = jnp.concatenate([jnp.asarray(W_DOT), jnp.eye(N_OUT)[-1:]])
+    out_r, g, aux_r = _VJP[CHECKPOINTS[0]](theta, w)
+    d_out, g = np.asarray(d_out), np.asarray(g)
+    return dict(
+        fwd=d_out[:5].T, jv=d_out[5:], jtw=g[:-1], grad=g[-1], out=np.asarray(out),
+        out_r=np.asarray(out_r), aux=aux, aux_r=aux_r,
+    )  # fmt: skip
+
+
+def test_run_is_a_contact_run(derivatives):
+    """The scene does what the tests assume: contacts act, Newton converges every step, both
+    solvers take the same iterations and reach the same state."""
+    d = derivatives
+    out, out_r, aux, aux_r = d["out"], d["out_r"], d["aux"], d["aux_r"]
+    assert int(aux["status"]) == 0 and int(aux["failed"]) == 0
+    assert int(jnp.sum(aux["edge"] >= 0)) >= 2  # contacts at the end
+    assert int(aux["iters"]) == int(aux_r["iters"])
+    assert int(aux["iters"]) > 1.5 * N_STEPS  # the iteration works (not one increment a step)
+    # the two loops round differently; the bouncing amplifies it (measured 2e-12 m)
+    np.testing.assert_allclose(out_r, out, rtol=0, atol=1e-10)
+    assert np.all(out[1:9:3] < np.asarray(Q0[:, 1]))  # the grains fell and landed
+
+
+def test_dot_test_forward_equals_reverse(derivatives):
+    """``<w, J v>`` (jvp, while-loop Newton) equals ``<J^T w, v>`` (vjp, unrolled Newton, 16
+        checkpoints) to 1e-10 relative for random ``v``, ``w``; so does the mean height's
+    gradient."""
+    d = derivatives
+    for v, w, jv, jtw in zip(V_DOT, W_DOT, d["jv"], d["jtw"], strict=True):
+        assert float(w @ jv) == pytest.approx(float(jtw @ v), rel=1e-10)
+    g, fwd = d["grad"], d["fwd"][-1]  # the mean height's gradient both ways
+    np.testing.assert_allclose(g, fwd, rtol=1e-9, atol=1e-12 * np.max(np.abs(fwd)))
+
+
+@pytest.mark.slow
+def test_checkpoints_do_not_change_the_gradient(derivatives):
+    """Reverse mode with 16 checkpoints (recomputing the steps between them) equals one
+    checkpoint per step, to 1e-9 relative (the recomputation is another compiled program:
+    round-off differs and grows through the run; measured 5e-11)."""
+    w = jnp.eye(N_OUT)[-1:]  # the mean height
+    _, g_all, _ = _VJP[CHECKPOINTS[1]](jnp.asarray(THETA), w)
+    g = derivatives["grad"]
+    np.testing.assert_allclose(np.asarray(g_all)[0], g, rtol=1e-9, atol=1e-12 * np.max(np.abs(g)))
+
+
+def test_matches_central_finite_differences(derivatives):
+    """Central FD of every output against every parameter, relative step ``s`` swept 1e-2 ...
+    1e-8, error against forward mode as a fraction of the column's largest entry. Where the
+    runs at ``theta +- h`` take the same iterations and end with the same contact list the
+    error is below 2e-5 over a plateau of two decades (three steps), one decade for ``nu``,
+    and its smallest value is below 1e-5.
+
+    Measured (s = 1e-2 ... 1e-8): v0 5.9e-1 3.3e-4 9.3e-8 2.0e-7 5.6e-6 5.6e-5 3.8e-4;
+    k_c 1.0e-2 7.8e-4 4.5e-6 1.3e-5 9.9e-6 1.1e-4 1.8e-3; beta 7.9e-4 2.8e-6 4.2e-6 6.9e-6
+    7.5e-5 4.9e-4 1.7e-3; nu 7.3e-1 5.4 1.5e-2 9.4e-5 2.3e-6 4.6e-6 1.2e-4; A 6.7e-1 2.1e-8
+    6.6e-8 6.5e-7 3.9e-6 8.3e-5 9.6e-4. Large steps cross contact events (the iteration
+    counts differ); at small steps the error grows like 1/h from a round-off floor of
+    about 1e-12 m in the outputs: ``v = (a1/h) q + hq`` loses ``eps |q| / h`` per step and the
+    bouncing amplifies it. For ``nu`` the events are crossed down to s = 1e-5 (h = 1 mHz:
+    the base phase at 30 ms moves by 2 pi h t = 2e-4 rad), so its plateau is s = 1e-6 ... 1e-7.
+    """
+    fwd = derivatives["fwd"]
+    rel_steps = 10.0 ** -np.arange(2, 9)
+    plus, minus = [], []
+    for i in range(5):
+        for s in rel_steps:
+            e = np.eye(5)[i] * s * THETA[i]
+            plus.append(THETA + e)
+            minus.append(THETA - e)
+    (op, ap), (om, am) = _primal_batch(jnp.asarray(plus)), _primal_batch(jnp.asarray(minus))
+    shape = (5, len(rel_steps))
+    op, om = np.asarray(op).reshape(*shape, -1), np.asarray(om).reshape(*shape, -1)
+    h = (rel_steps[None, :] * THETA[:, None])[..., None]
+    fd = (op - om) / (2 * h)  # (5, steps, 10)
+    scale = np.max(np.abs(fwd), axis=0)  # per parameter
+    err = np.max(np.abs(fd - fwd.T[:, None, :]), axis=-1) / scale[:, None]  # (5, steps)
+    same = (np.asarray(ap["iters"]) == np.asarray(am["iters"])).reshape(shape)
+    same &= np.all(np.asarray(ap["edge"]) == np.asarray(am["edge"]), axis=-1).reshape(shape)
+    same &= (np.asarray(ap["failed"]) == 0).reshape(shape) & (
+        np.asarray(am["failed"]) == 0
+    ).reshape(shape)
+    print("relative FD error (param x step 1e-2..1e-8):\n", np.array2string(err, precision=1))
+    print("same iterations and contacts at theta +- h:\n", same)
+    for i, name in enumerate(NAMES):
+        good = (err[i] < 2e-5) & same[i]
+        width = 2 if name == "nu" else 3
+        run = np.convolve(good.astype(int), np.ones(width, int), mode="valid")
+        assert np.any(run == width), (name, err[i], same[i])
+        assert np.min(err[i][same[i]]) < 1e-5, (name, err[i])
