@@ -29,10 +29,10 @@ fast (contact) modes.
   cross terms dropped: block-Jacobi, linear convergence); ``"none"`` ``G = M a0/h^2``
   (fixed point); ``"dense"`` the full ``3N x 3N`` Jacobian (small N only). The fixed point
   is the exact Park solution whatever ``G`` is; ``G`` is stop-gradiented. By default
-  (`refresh` ``"step"``) ``G`` is built once per step at the predictor and reused by every
-  iteration (a chord iteration, as diffrax's ``VeryChord``): building the blocks (a
-  ``jacfwd`` per contact) costs far more than a residual; ``"iteration"`` rebuilds it at
-  every iterate.
+  (`refresh` ``"step"``) ``G`` is built at the predictor, rebuilt at the first iterate and
+  after any slow iteration (``theta > 0.5``), and otherwise reused (a chord iteration, as
+  diffrax's ``VeryChord``): building the blocks (a ``jacfwd`` per contact) costs far more
+  than a residual; ``"iteration"`` rebuilds it at every iterate.
 - **Stop test** (Hairer and Wanner, numerics.md §1.3): ``theta_k = |dq_k| / |dq_{k-1}|``;
   converged when ``eta_k |dq_k| <= kappa`` with ``eta_k = theta_k / (1 - theta_k)``, at the
   first iteration when ``|dq_0| <= kappa`` (no rate is carried over from the last step: a
@@ -454,9 +454,9 @@ class Park(diffrax.AbstractSolver):
     ``"none"`` | ``"dense"``; `max_iters` (default 8); `kappa` the stop tolerance on the
     estimated iteration error (0.05); `unroll`: iterate a fixed ``max_iters`` times with
     ``lax.scan`` (masked after convergence) so reverse-mode gradients work, instead of a
-    ``lax.while_loop``; `refresh`: ``"step"`` (default) builds the iteration matrix once per
-    step at the predictor, ``"iteration"`` at every iterate (fewer iterations after a
-    contact switch, each far dearer);
+    ``lax.while_loop``; `refresh`: ``"step"`` (default) builds the iteration matrix at the
+    predictor and the first iterate (and again after a slow iteration), ``"iteration"`` at
+    every iterate;
     `depth_mask`: a listed contact acts only while ``Delta > 0`` (always so when tension is
     not clipped). Off by default: the dashpot makes the force jump from 0 to ``mu dDelta``
     at ``Delta = 0`` and Newton then cycles between the two sides; without the mask the
@@ -579,8 +579,11 @@ class Park(diffrax.AbstractSolver):
         """One Newton iteration, damped to half a step when the increment barely shrinks
         (``theta > 0.9``): contact and stick/slip switches make the plain iteration cycle
         between two iterates, and the half step lands between them. With `refresh`
-        ``"step"`` the matrix is rebuilt at the iterate after a slow iteration (``theta >
-        0.5``: typically a contact that closed after the predictor)."""
+        ``"step"`` the matrix built at the predictor is rebuilt at the first iterate and
+        after any slow iteration (``theta > 0.5``): a contact that closes or opens after the
+        predictor is not in the predictor's blocks, and without it the iteration diverges
+        for that body (at ``h k_c = 0.7`` 7 % of the steps failed with the predictor's blocks
+        alone, 0.05 % with the rebuild)."""
         r, cf = park_residual(scene, fc, t1, c.q, hist)
         mat = c.mat
         if self.refresh == "iteration":
@@ -596,7 +599,7 @@ class Park(diffrax.AbstractSolver):
         eta = jnp.where(first, 1.0, theta / jnp.maximum(1.0 - theta, 1e-300))
         done = (~slow & (eta * norm <= self.kappa)) | (norm <= _FLOOR * self.kappa)
         step = jnp.where(slow, 0.5, 1.0) * dq
-        stale = None if c.stale is None else ~first & (theta > _REFRESH)
+        stale = None if c.stale is None else first | (theta > _REFRESH)
         kept = c.mat if self.refresh == "iteration" else mat
         return _Newton(c.q + step, norm, c.k + 1, done, cf, kept, stale)
 
