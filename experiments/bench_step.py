@@ -144,12 +144,13 @@ def _compiled(fn, *args):
     return compiled, time.perf_counter() - t0
 
 
-def scan_steps(scene: jb.Scene, n_steps: int):
-    """``(kin, contacts, h) -> (kin, contacts)``: ``n_steps`` semi-implicit Euler steps in a
-    bare ``lax.scan`` (what ``jb.solve`` does per step, without diffrax)."""
+def scan_steps(scene: jb.Scene, n_steps: int, solver=None):
+    """``(kin, solver_state, h) -> (kin, solver_state)``: ``n_steps`` fixed steps of
+    `solver` (default semi-implicit Euler; a :class:`Park` takes a ParkState) in a bare
+    ``lax.scan`` (what ``jb.solve`` does per step, without diffrax)."""
     from jaxballast.integrators import SemiImplicitEuler
 
-    solver = SemiImplicitEuler()
+    solver = SemiImplicitEuler() if solver is None else solver
 
     def run(kin, cs, h):
         def body(carry, _):
@@ -216,21 +217,6 @@ def implicit_solvers() -> dict:
     }
 
 
-def scan_park(scene: jb.Scene, solver, n_steps: int):
-    """``(kin, park_state, h) -> (kin, park_state)``: ``n_steps`` fixed steps of ``solver``
-    (a :class:`Park`) in a bare ``lax.scan``."""
-
-    def run(kin, st, h):
-        def body(carry, _):
-            y, c = carry
-            y1, _, _, c1, _ = solver.step(None, 0.0 * h, h, y, scene, c, False)
-            return (y1, c1), None
-
-        return jax.lax.scan(body, (kin, st), None, length=n_steps)[0]
-
-    return run
-
-
 def _repeat(fn, n: int):
     """``fn(q, *rest)`` evaluated ``n`` times in one ``lax.fori_loop``, each evaluation fed
     the last (``q + 1e-300 fn(q)``: the same values, a data dependence so that nothing is
@@ -288,7 +274,7 @@ def unrolled_iteration_ms(scene, solver, kin, st, h, n_steps, repeats, ks=(2, 8)
     out = []
     for k in ks:
         fixed = dataclasses.replace(solver, unroll=True, max_iters=k)
-        run, _ = _compiled(scan_park(scene, fixed, n_steps), kin, st, h)
+        run, _ = _compiled(scan_steps(scene, n_steps, fixed), kin, st, h)
         out.append(min(_times(run, (kin, st, h), repeats)) / n_steps)
     return round(1e3 * (out[1] - out[0]) / (ks[1] - ks[0]), 3)
 
@@ -302,7 +288,7 @@ def bench_park(scene, state, solver, dts, n_steps, repeats, unrolled=False) -> l
     kin = Kin(state.q, state.v, jnp.zeros((), state.q.dtype))
     hs = [jnp.asarray(dt, state.q.dtype) for dt in dts]
     sts = [park_state(scene, state, h).contacts for h in hs]
-    run, compile_s = _compiled(scan_park(scene, solver, n_steps), kin, sts[0], hs[0])
+    run, compile_s = _compiled(scan_steps(scene, n_steps, solver), kin, sts[0], hs[0])
     out = []
     for i, (h, st) in enumerate(zip(hs, sts, strict=True)):
         y, fin = run(kin, st, h)

@@ -129,6 +129,13 @@ def _assert_clean(y, pk):
     assert int(y.status) & HARD == 0, int(y.status)
 
 
+def _solver_and_step(kind: str, scene):
+    """Semi-implicit Euler at ``jb.stable_step`` (``kind == "explicit"``) or Park at 1e-4 s."""
+    if kind == "explicit":
+        return jb.SemiImplicitEuler(), float(jb.stable_step(scene.params, scene.shapes, 4))
+    return Park(), 1e-4
+
+
 # --- 1. stiff contacts ---------------------------------------------------------------------
 
 
@@ -342,10 +349,7 @@ def test_release_from_deep_overlap(kind):
     e_el = _elastic_energy(scene, pairs, DELTA0)
     m = np.asarray(scene.shapes.mass[:4])
     bound = np.sqrt(2.0 * (e_el + np.sum(m) * G * DELTA0) / m)
-    if kind == "explicit":
-        solver, dt = jb.SemiImplicitEuler(), float(jb.stable_step(scene.params, scene.shapes, 4))
-    else:
-        solver, dt = Park(), 1e-4
+    solver, dt = _solver_and_step(kind, scene)
     n = int(0.05 / dt)
     y, state, pk = _run(solver, scene, q0, jnp.zeros_like(q0), n, dt)
     _assert_clean(y, pk)
@@ -463,10 +467,7 @@ def test_base_vibration_above_natural_frequency(kind):
     v_peak = AMP * 2 * np.pi * NU
     m_total = float(np.sum(scene.shapes.mass[:4]))
     bound = 0.5 * m_total * (2 * v_peak) ** 2
-    if kind == "explicit":
-        solver, dt = jb.SemiImplicitEuler(), float(jb.stable_step(scene.params, scene.shapes, 4))
-    else:
-        solver, dt = Park(), 1e-4
+    solver, dt = _solver_and_step(kind, scene)
     n = int(0.03 / dt)
     y, state, pk = _run(solver, scene, q0, jnp.zeros_like(q0), n, dt)
     _assert_clean(y, pk)
