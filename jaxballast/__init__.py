@@ -5,6 +5,7 @@ Pipeline: geometry -> broadphase -> narrowphase -> forces -> integrators -> scen
 -> viz. See the README for a tour.
 """
 
+from . import metrics as metrics
 from ._boundaries import Motion as Motion
 from ._boundaries import box_polygons as box_polygons
 from ._broadphase import Pairs as Pairs
@@ -16,9 +17,8 @@ from ._config import Params as Params
 from ._config import PhysicsConfig as PhysicsConfig
 from ._contacts import ContactState as ContactState
 from ._contacts import Flags as Flags
-from ._dynamics import Kin as Kin
-from ._dynamics import Status as Status
 from ._forces import ContactForces as ContactForces
+from ._forces import ContactList as ContactList
 from ._geometry import Shapes as Shapes
 from ._geometry import chamfer as chamfer
 from ._geometry import mass_properties as mass_properties
@@ -34,34 +34,46 @@ from ._io import save as save
 from ._io import save_series as save_series
 from ._scene import Scene as Scene
 from ._scene import make_scene as make_scene
-from ._simulate import Run as Run
-from ._simulate import Settle as Settle
-from ._simulate import SimulationError as SimulationError
-from ._simulate import Solution as Solution
-from ._simulate import State as State
+from ._simulate import Interrupted as Interrupted
 from ._simulate import boundary_reactions as boundary_reactions
 from ._simulate import contacts_of as contacts_of
 from ._simulate import initial_state as initial_state
+from ._simulate import park_solve as park_solve
+from ._simulate import reference_simulate as reference_simulate
+from ._simulate import reference_solve as reference_solve
 from ._simulate import simulate as simulate
 from ._simulate import solve as solve
 from ._simulate import stable_step as stable_step
+from ._state import HARD as HARD
+from ._state import Kin as Kin
+from ._state import Observed as Observed
+from ._state import Run as Run
+from ._state import Settle as Settle
+from ._state import SimulationError as SimulationError
+from ._state import Solution as Solution
+from ._state import State as State
+from ._state import Status as Status
+from .integrators import GrainSolver as GrainSolver
 from .integrators import Park as Park
 from .integrators import ParkState as ParkState
 from .integrators import SemiImplicitEuler as SemiImplicitEuler
-from .integrators import park_solve as park_solve
 from .integrators import park_state as park_state
-from .integrators import reference_simulate as reference_simulate
-from .integrators import reference_solve as reference_solve
 
-__version__ = "0.1.0"
+try:  # the installed distribution's version
+    from importlib.metadata import version as _version
+
+    __version__ = _version("jaxballast")
+except ImportError:  # importlib.metadata.PackageNotFoundError: not installed
+    __version__ = "0+unknown"
 
 __all__ = [
-    "Capacity", "ContactForces", "ContactState", "Flags", "Grading", "Kin", "Motion", "Pairs",
-    "Params", "PhysicsConfig", "Run", "Scene", "SemiImplicitEuler", "Settle", "Shapes",
-    "SimulationError", "Solution", "State", "Status", "box_polygons", "brute_force_pairs",
-    "cell_list_pairs", "chamfer", "find_pairs", "generate_polygons", "initial_state",
-    "make_scene", "mass_properties", "pack_shapes", "sieve_size", "simulate", "solve",
-    "stable_step", "validate_polygon", "world_vertices", "contacts_of", "boundary_reactions",
-    "load", "load_series", "save", "save_series", "reference_solve", "reference_simulate",
-    "Park", "ParkState", "park_solve", "park_state",
+    "Capacity", "ContactForces", "ContactList", "ContactState", "Flags", "GrainSolver",
+    "Grading", "HARD", "Interrupted", "Kin", "Motion", "Observed", "Pairs", "Params", "Park",
+    "ParkState", "PhysicsConfig", "Run", "Scene", "SemiImplicitEuler", "Settle", "Shapes",
+    "SimulationError", "Solution", "State", "Status", "box_polygons", "boundary_reactions",
+    "brute_force_pairs", "cell_list_pairs", "chamfer", "contacts_of", "find_pairs",
+    "generate_polygons", "initial_state", "load", "load_series", "make_scene",
+    "mass_properties", "metrics", "pack_shapes", "park_solve", "park_state",
+    "reference_simulate", "reference_solve", "save", "save_series", "sieve_size", "simulate",
+    "solve", "stable_step", "validate_polygon", "world_vertices",
 ]  # fmt: skip

@@ -1,8 +1,13 @@
 """Static configuration (what is traced) and traced parameters (what may be differentiated).
 
-The rule (STYLE.md habit 2): anything that changes shapes, loop counts or which physics is
-traced is a field of the frozen, hashable :class:`PhysicsConfig` or :class:`Capacity`; every
+The rule: anything that changes shapes, loop counts or which physics is traced is a field of
+the frozen, hashable :class:`PhysicsConfig` or :class:`Capacity` (a change recompiles); every
 number a user may differentiate or ``vmap`` over is an array leaf of :class:`Params`.
+
+Every concrete parameter value is checked where it enters (:class:`Params`,
+:func:`check_params`, :meth:`~jaxballast.Scene.with_params`): each element must be finite and
+in its field's range, otherwise a ``ValueError`` names the field, the range and the value.
+Traced values (inside ``jit``, ``vmap`` or ``grad``) cannot be inspected and pass unchecked.
 """
 
 from __future__ import annotations
@@ -12,7 +17,9 @@ import math
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 FrictionLaw = Literal["none", "stick_slip", "regularized"]
@@ -28,15 +35,21 @@ class PhysicsConfig:
     - `gravity`: apply gravity ``-g e_y`` to every grain.
     - `damping`: apply the contact dashpot ``mu * dDelta/dt`` (normal) and ``d_t v_t`` (stick).
     - `clip_tension`: normal force is compressive only, ``lambda = max(0, c Delta + mu dDelta)``.
-      With ``False`` the tensile (sticky) tail is kept (numerics.md §2.3).
+      With ``False`` the tensile (sticky) tail of the law is kept: a separating contact pulls
+      until its depth reaches 0.
     - `friction`: ``"none"``, ``"stick_slip"`` (elastic stick capped by ``f lambda``,
       Cundall-Strack) or ``"regularized"`` (history free ``-f lambda v_t / sqrt(v_t^2+v_eps^2)``).
     - `moving_boundaries`: evaluate the boundary motion ``(pose(t), velocity(t))``; when off the
-      boundaries are fixed at their reference pose.
+      boundaries are fixed at their reference pose. ``None`` (the default): decided by the
+      scene, :func:`~jaxballast.make_scene` sets it to ``True`` when its
+      :class:`~jaxballast.Motion` has a non-zero amplitude and to ``False`` otherwise, so a
+      built scene always holds a bool. ``False`` with a moving motion is an error; ``True``
+      with zero amplitude is allowed (e.g. to differentiate with respect to an amplitude
+      that starts at 0).
     - `narrow_phase`: ``"zone"`` (the sensitivity-zone method, convex and non-convex grains) or
       ``"convex"`` (inside iff every edge depth >= 0, depth = the smallest, no zone cap).
     - `entry_test`: the paper's extra test that the vertex's outer bisector crosses the edge it
-      is found behind (drops false hits in non-convex grains, numerics.md §3.1). Off by
+      is found behind (drops false hits next to the reflex corners of non-convex grains). Off by
       default: it also drops real corner contacts (a vertex that slides in sideways), and in
       a fill those vertices sink deeper than their zone.
     - `onset_ramp`: scale the dashpot by ``min(1, Delta/Delta_r)`` to smooth contact onset.
@@ -46,7 +59,7 @@ class PhysicsConfig:
     damping: bool = True
     clip_tension: bool = True
     friction: FrictionLaw = "stick_slip"
-    moving_boundaries: bool = False
+    moving_boundaries: bool | None = None
     narrow_phase: NarrowPhase = "zone"
     entry_test: bool = False
     onset_ramp: bool = False
@@ -61,6 +74,19 @@ class PhysicsConfig:
             raise ValueError(
                 f"PhysicsConfig.narrow_phase must be 'zone' or 'convex'; got {self.narrow_phase!r}"
             )
+        for name in ("gravity", "damping", "clip_tension", "entry_test", "onset_ramp"):
+            value = getattr(self, name)
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"PhysicsConfig.{name} must be True or False; got {value!r}")
+            object.__setattr__(self, name, bool(value))
+        moving = self.moving_boundaries
+        if not (moving is None or isinstance(moving, (bool, np.bool_))):
+            raise ValueError(
+                "PhysicsConfig.moving_boundaries must be True, False or None (decided by the "
+                f"scene); got {moving!r}"
+            )
+        if moving is not None:
+            object.__setattr__(self, "moving_boundaries", bool(moving))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,17 +152,22 @@ class Capacity:
 
 
 class Params(eqx.Module):
-    """Traced physical parameters (SI units). Each is a scalar array; differentiable.
+    """Traced physical parameters (SI units). Each is a scalar array (or an array of values
+    to ``vmap`` over); differentiable.
 
     **Fields:**
 
-    - `k_c`: partial contact frequency (rad/s); normal stiffness ``c = m* k_c^2``.
-    - `beta`: contact damping as a fraction of critical; ``mu = 2 beta sqrt(c m*)``.
-    - `friction`: Coulomb friction coefficient ``f`` (-).
-    - `kappa_t`: tangential (stick) stiffness as a fraction of the normal one, ``k_t = kappa_t c``.
-    - `v_eps`: velocity scale of the regularised friction law (m/s).
-    - `g`: gravitational acceleration (m/s^2), acting along ``-y``.
-    - `ramp`: onset-ramp depth ``Delta_r`` (m), used when ``PhysicsConfig.onset_ramp``.
+    - `k_c`: partial contact frequency (rad/s), > 0; normal stiffness ``c = m* k_c^2``.
+    - `beta`: contact damping as a fraction of critical, >= 0; ``mu = 2 beta sqrt(c m*)``.
+    - `friction`: Coulomb friction coefficient ``f`` (-), >= 0.
+    - `kappa_t`: tangential (stick) stiffness as a fraction of the normal one, > 0;
+      ``k_t = kappa_t c``.
+    - `v_eps`: velocity scale of the regularised friction law (m/s), > 0.
+    - `g`: gravitational acceleration (m/s^2), >= 0, acting along ``-y``.
+    - `ramp`: onset-ramp depth ``Delta_r`` (m), > 0, used when ``PhysicsConfig.onset_ramp``.
+
+    Every element of a concrete value must be finite and in its range (:func:`check_params`);
+    a ``ValueError`` names the field otherwise. Traced values pass unchecked.
     """
 
     k_c: Float[Array, ""]
@@ -157,29 +188,84 @@ class Params(eqx.Module):
         g=9.81,
         ramp=1e-5,
     ):
-        _check_range("k_c", k_c, 0.0, math.inf, "rad/s", low_open=True)
-        _check_range("beta", beta, 0.0, math.inf, "-")
-        _check_range("friction", friction, 0.0, math.inf, "-")
-        _check_range("kappa_t", kappa_t, 0.0, math.inf, "-", low_open=True)
-        _check_range("v_eps", v_eps, 0.0, math.inf, "m/s", low_open=True)
-        _check_range("g", g, 0.0, math.inf, "m/s^2")
-        _check_range("ramp", ramp, 0.0, math.inf, "m", low_open=True)
-        self.k_c = jnp.asarray(k_c, dtype=float)
-        self.beta = jnp.asarray(beta, dtype=float)
-        self.friction = jnp.asarray(friction, dtype=float)
-        self.kappa_t = jnp.asarray(kappa_t, dtype=float)
-        self.v_eps = jnp.asarray(v_eps, dtype=float)
-        self.g = jnp.asarray(g, dtype=float)
-        self.ramp = jnp.asarray(ramp, dtype=float)
+        values = dict(
+            k_c=k_c, beta=beta, friction=friction, kappa_t=kappa_t, v_eps=v_eps, g=g, ramp=ramp
+        )
+        for name, value in values.items():
+            check_param(name, value)
+        for name, value in values.items():
+            setattr(self, name, jnp.asarray(value, dtype=float))
 
 
-def _check_range(name, value, low, high, unit, low_open=False):
-    """Raise a clear error for a concrete out-of-range parameter; traced values pass through."""
+# field -> (lower bound, lower bound excluded, unit); every upper bound is +inf (excluded)
+PARAM_RANGES: dict[str, tuple[float, bool, str]] = {
+    "k_c": (0.0, True, "rad/s"),
+    "beta": (0.0, False, "-"),
+    "friction": (0.0, False, "-"),
+    "kappa_t": (0.0, True, "-"),
+    "v_eps": (0.0, True, "m/s"),
+    "g": (0.0, False, "m/s^2"),
+    "ramp": (0.0, True, "m"),
+}
+
+
+def is_traced(value) -> bool:
+    """Whether `value` is, or holds, a JAX tracer (its numbers are unknown until run time)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(value))
+
+
+def concrete_array(owner: str, value) -> np.ndarray | None:
+    """`value` as a float numpy array, or None when it is traced. Raises a ``ValueError``
+    naming `owner` for a value that is not real numbers (a string, a complex or bool array,
+    a ragged list)."""
+    if is_traced(value):
+        return None
     try:
-        v = float(value)
-    except (TypeError, ValueError, Exception):  # a tracer or an array of many values
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as err:
+        raise ValueError(
+            f"{owner} must be a real number or an array of them; got {value!r}"
+        ) from err
+    if arr.dtype == object or not (
+        np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+    ):
+        raise ValueError(f"{owner} must be a real number or an array of them; got {value!r}")
+    return arr.astype(float)
+
+
+def first_bad(arr: np.ndarray, ok: np.ndarray) -> str:
+    """``"<value>"`` (a single value) or ``"<value> at index <i>"`` for the first element of
+    `arr` where `ok` is False."""
+    if arr.ndim == 0:
+        return repr(float(arr))
+    idx = tuple(int(i) for i in np.argwhere(~ok)[0])
+    where = idx[0] if len(idx) == 1 else idx
+    return f"{float(arr[idx])!r} at index {where}"
+
+
+def check_param(name: str, value) -> None:
+    """Raise a ``ValueError`` naming ``Params.<name>``, its range and the offending value when
+    any element of a concrete `value` is not finite or out of range; traced values pass."""
+    if name not in PARAM_RANGES:
+        raise ValueError(f"Params has no field {name!r}; the fields are {', '.join(PARAM_RANGES)}")
+    arr = concrete_array(f"Params.{name}", value)
+    if arr is None:
         return
-    ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
-    if not ok:
+    low, low_open, unit = PARAM_RANGES[name]
+    ok = np.isfinite(arr) & ((arr > low) if low_open else (arr >= low))
+    if not np.all(ok):
         bracket = "(" if low_open else "["
-        raise ValueError(f"Params.{name} must be in {bracket}{low}, {high}] {unit}; got {value!r}")
+        raise ValueError(
+            f"Params.{name} must be finite and in {bracket}{low:g}, inf)"
+            f"{'' if unit == '-' else ' ' + unit}; got {first_bad(arr, ok)}"
+        )
+
+
+def check_params(params: Params) -> Params:
+    """Check every field of an existing :class:`Params` (e.g. one changed with
+    ``eqx.tree_at``) as :class:`Params` does; traced fields pass. Returns `params`."""
+    if not isinstance(params, Params):
+        raise ValueError(f"params must be a jaxballast.Params; got {type(params).__name__}")
+    for name in PARAM_RANGES:
+        check_param(name, getattr(params, name))
+    return params

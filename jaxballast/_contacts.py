@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._broadphase import Pairs, cell_list_pairs
-from ._forces import ContactForces, contact_forces
+from ._forces import ContactForces, ContactList, contact_forces
 from ._geometry import rotation
 from ._narrowphase import (
     WorldShapes,
@@ -28,7 +28,10 @@ from ._narrowphase import (
 )
 from ._scene import Scene
 
-__all__ = ["Flags", "ContactState", "init_contacts", "update_contacts", "all_pairs"]
+__all__ = [
+    "Flags", "ContactState", "init_contacts", "detect", "evaluate", "commit", "update_contacts",
+    "refresh_pairs", "all_pairs", "resize_contacts", "overflowed",
+]  # fmt: skip
 
 
 class Flags(eqx.Module):
@@ -129,7 +132,7 @@ def _remap(
     return jnp.concatenate([xi, cs.xi[n_gg:]]), jnp.concatenate([edge, cs.edge[n_gg:]])
 
 
-def _maybe_rebuild(scene: Scene, q: Float[Array, "grains 3"], cs: ContactState) -> ContactState:
+def refresh_pairs(scene: Scene, q: Float[Array, "grains 3"], cs: ContactState) -> ContactState:
     """Rebuild the neighbour list once any grain has moved more than ``skin / 2``.
 
     Bounding circles sit at the centroids, so rotation never invalidates the list."""
@@ -191,25 +194,23 @@ def _candidates(scene: Scene, world: WorldShapes, cs: ContactState, mask) -> Boo
     return jnp.concatenate([gg, gb])
 
 
-def update_contacts(
-    scene: Scene,
-    q_all: Float[Array, "bodies 3"],
-    v_all: Float[Array, "bodies 3"],
-    cs: ContactState,
-    h: Float[Array, ""],
-) -> tuple[ContactForces, ContactState]:
-    """Detect contacts at poses ``q_all`` and evaluate their forces.
+def detect(
+    scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState
+) -> tuple[ContactList, ContactState]:
+    """Find the contacts at body poses ``q_all`` ``(bodies, 3)``: rebuild the neighbour list
+    when due, then the compact contact list with the friction history ``xi`` each contact
+    carries into the step (its slot's, when the vertex is behind the same edge as before).
 
     Two compactions keep the cost near the number of contacts: the slots whose vertex lies in
     the other body's bounding box (capacity ``capacity.candidate_capacity``) get the edge test
-    of the narrow phase, and the active ones among them form the contact list. Slots are
-    visited in increasing order, so the list is the one a test of every slot would give.
+    of the narrow phase, and the active ones among them form the contact list (capacity
+    ``capacity.contacts``). Slots are visited in increasing order, so the list is the one a
+    test of every slot would give, sorted by slot (the contacts of one pair are adjacent).
 
-    Returns the compact :class:`ContactForces` (capacity ``capacity.contacts``) and the
-    updated :class:`ContactState` (new stick history, flags).
-    """
+    Returns the list and the contact state with the new pair list and flags (its slot history
+    is still that of the last step: :func:`commit` writes the new one)."""
     g = scene.n_grains
-    cs = _maybe_rebuild(scene, q_all[:g], cs)
+    cs = refresh_pairs(scene, q_all[:g], cs)
     idx, mask = all_pairs(scene, q_all, cs)
     world = to_world(scene.shapes, q_all)
     cand = _candidates(scene, world, cs, mask)
@@ -227,19 +228,49 @@ def update_contacts(
     slot = jnp.where(in_list, cand_slot[r], n_slots)
     s = jnp.minimum(slot, n_slots - 1)
     pair, direction, vertex = _split_slot(s, nv)
-    body_a = idx[pair, direction]
-    body_b = idx[pair, 1 - direction]
     edge = jnp.where(in_list, hits.edge[r], 0)
-    same_edge = cs.edge[s] == edge
-    xi = jnp.where(in_list & same_edge, cs.xi[s], 0.0)
-    cf = contact_forces(
-        scene.shapes, scene.params, scene.config, q_all, v_all,
-        body_a, body_b, vertex, edge, in_list, xi, h,
+    xi = jnp.where(in_list & (cs.edge[s] == edge), cs.xi[s], 0.0)
+    found = ContactList(
+        body_a=idx[pair, direction], body_b=idx[pair, 1 - direction], vertex=vertex,
+        edge=edge, mask=in_list, xi=xi, pair=jnp.where(in_list, pair, -1), slot=slot,
     )  # fmt: skip
-    new_xi = jnp.zeros_like(cs.xi).at[slot].set(cf.xi, mode="drop")
-    new_edge = jnp.full_like(cs.edge, -1).at[slot].set(edge, mode="drop")
     flags = _contact_flags(cs.flags, hits, jnp.sum(cand))
-    return cf, ContactState(cs.pairs, cs.q_ref, new_xi, new_edge, flags)
+    return found, eqx.tree_at(lambda c: c.flags, cs, flags)
+
+
+def evaluate(
+    scene: Scene,
+    contacts: ContactList,
+    q_all: Float[Array, "bodies 3"],
+    v_all: Float[Array, "bodies 3"],
+    h: Float[Array, ""],
+) -> ContactForces:
+    """The forces of a contact list at body poses and velocities ``(bodies, 3)``; ``h`` (s)
+    is the step of the stick law (0: no stick increment)."""
+    return contact_forces(scene.shapes, scene.params, scene.config, q_all, v_all, contacts, h)
+
+
+def commit(cs: ContactState, contacts: ContactList, cf: ContactForces) -> ContactState:
+    """Write the new stick displacements and edges of the acting contacts to their slots;
+    every other slot is reset (no contact, no history)."""
+    xi = jnp.zeros_like(cs.xi).at[contacts.slot].set(cf.xi, mode="drop")
+    edge = jnp.where(cf.mask, contacts.edge, -1)
+    edge = jnp.full_like(cs.edge, -1).at[contacts.slot].set(edge, mode="drop")
+    return ContactState(cs.pairs, cs.q_ref, xi, edge, cs.flags)
+
+
+def update_contacts(
+    scene: Scene,
+    q_all: Float[Array, "bodies 3"],
+    v_all: Float[Array, "bodies 3"],
+    cs: ContactState,
+    h: Float[Array, ""],
+) -> tuple[ContactForces, ContactState]:
+    """:func:`detect`, :func:`evaluate` and :func:`commit` in one: the forces at
+    ``(q_all, v_all)`` and the contact state after the step."""
+    found, cs = detect(scene, q_all, cs)
+    cf = evaluate(scene, found, q_all, v_all, h)
+    return cf, commit(cs, found, cf)
 
 
 _BITS_PER_ROW = 24

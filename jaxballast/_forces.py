@@ -1,6 +1,6 @@
 r"""Contact kinematics and force laws: linear viscoelastic normal force, Coulomb friction.
 
-Convention (numerics.md §2.1): the vertex ``x`` of body A lies behind edge ``k`` of body B;
+Convention: the vertex ``x`` of body A lies behind edge ``k`` of body B;
 ``n`` is B's outward edge normal, ``t = e_k`` its edge direction and
 ``v_rel = v_A(P) - v_B(P)`` at the contact point ``P = x + (Delta/2) n`` (applied to both
 bodies, so force pairs are collinear and angular momentum is conserved).
@@ -27,7 +27,8 @@ from ._config import Params, PhysicsConfig
 from ._geometry import Shapes, rotation
 
 __all__ = [
-    "ContactForces", "contact_kinematics", "normal_force", "friction_force", "contact_forces",
+    "ContactList", "ContactForces", "contact_kinematics", "normal_force", "friction_force",
+    "contact_forces", "body_loads", "depth",
 ]
 
 
@@ -39,7 +40,7 @@ def _cross(a, b):
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _depth(qa, qb, rho_a, rho_b, e_b):
+def depth(qa, qb, rho_a, rho_b, e_b):
     """Depth ``Delta = nu . (x - p)`` of A's vertex behind B's edge line, and the geometry."""
     x = qa[:2] + rotation(qa[2]) @ rho_a
     p = qb[:2] + rotation(qb[2]) @ rho_b
@@ -55,7 +56,7 @@ def contact_kinematics(qa, qb, va, vb, rho_a, rho_b, e_b):
     B; ``rho_a`` the vertex, ``rho_b`` the edge start and ``e_b`` the edge direction in their
     body frames.
     """
-    fun = lambda qa_, qb_: _depth(qa_, qb_, rho_a, rho_b, e_b)
+    fun = lambda qa_, qb_: depth(qa_, qb_, rho_a, rho_b, e_b)
     (delta, (x, e)), (ddelta, _) = jax.jvp(fun, (qa, qb), (va, vb))
     n = -_perp(e)
     point = x + 0.5 * delta * n
@@ -101,13 +102,44 @@ def friction_force(lam, v_t, xi, m_star, h, params: Params, config: PhysicsConfi
     return f_t, jnp.where(stick, xi_trial, -f_t / k_t)
 
 
+class ContactList(eqx.Module):
+    """A compact list of vertex contacts, capacity ``C``: what detection finds and the force
+    law evaluates.
+
+    - `body_a` vertex owner, `body_b` edge owner, `vertex` (of A), `edge` (of B) ``(C,)``.
+    - `mask` ``(C,)``: the entry holds a contact that acts.
+    - `xi` ``(C,)``: the stick displacement (m) carried into the step.
+    - `pair` ``(C,)``: row of the contact's body pair in the pair list (entries of one pair
+      are adjacent: the list is sorted by slot).
+    - `slot` ``(C,)``: the flat history slot (``n_slots`` for empty entries).
+    """
+
+    body_a: Int[Array, " C"]
+    body_b: Int[Array, " C"]
+    vertex: Int[Array, " C"]
+    edge: Int[Array, " C"]
+    mask: Bool[Array, " C"]
+    xi: Float[Array, " C"]
+    pair: Int[Array, " C"]
+    slot: Int[Array, " C"]
+
+    def with_mask(self, mask: Bool[Array, " C"]) -> ContactList:
+        """The same list with another mask (e.g. only the contacts with ``Delta > 0``)."""
+        return eqx.tree_at(lambda c: c.mask, self, mask)
+
+    @property
+    def capacity(self) -> int:
+        return self.body_a.shape[0]
+
+
 class ContactForces(eqx.Module):
     """Forces of a compact contact list, capacity ``C`` (force and point per contact).
 
-    `body_a`, `body_b` ``(C,)``: vertex owner and edge owner; `mask` ``(C,)``; `point` ``(C, 2)``
-    (m); `normal` ``(C, 2)`` outward normal of B's edge; `depth` ``(C,)`` (m); `normal_force`
-    ``(C,)`` and `tangential_force` ``(C,)`` (N per m); `force` ``(C, 2)`` total force on A
-    (B gets ``-force``); `xi` ``(C,)`` new stick displacement (m); `stick` ``(C,)``.
+    `body_a`, `body_b` ``(C,)``: vertex owner and edge owner; `mask` ``(C,)``; `pair` ``(C,)``
+    the pair-list row (see :class:`ContactList`); `point` ``(C, 2)`` (m); `normal` ``(C, 2)``
+    outward normal of B's edge; `depth` ``(C,)`` (m); `normal_force` ``(C,)`` and
+    `tangential_force` ``(C,)`` (N per m); `force` ``(C, 2)`` total force on A (B gets
+    ``-force``); `xi` ``(C,)`` new stick displacement (m); `stick` ``(C,)``.
     """
 
     body_a: Int[Array, " C"]
@@ -121,6 +153,7 @@ class ContactForces(eqx.Module):
     force: Float[Array, "C 2"]
     xi: Float[Array, " C"]
     stick: Bool[Array, " C"]
+    pair: Int[Array, " C"] | None = None
 
 
 def contact_forces(
@@ -129,24 +162,21 @@ def contact_forces(
     config: PhysicsConfig,
     q: Float[Array, "bodies 3"],
     v: Float[Array, "bodies 3"],
-    body_a: Int[Array, " C"],
-    body_b: Int[Array, " C"],
-    vertex: Int[Array, " C"],
-    edge: Int[Array, " C"],
-    mask: Bool[Array, " C"],
-    xi: Float[Array, " C"],
+    contacts: ContactList,
     h: Float[Array, ""],
 ) -> ContactForces:
     """Evaluate every contact of a compact list (vmapped) for body poses ``q`` and
     velocities ``v`` ``(bodies, 3)``; ``h`` is the step (s) used by the stick law."""
+    c = contacts
+    body_a, body_b, mask = c.body_a, c.body_b, c.mask
     kin = jax.vmap(contact_kinematics)(
         q[body_a],
         q[body_b],
         v[body_a],
         v[body_b],
-        shapes.rho[body_a, vertex],
-        shapes.rho[body_b, edge],
-        shapes.e[body_b, edge],
+        shapes.rho[body_a, c.vertex],
+        shapes.rho[body_b, c.edge],
+        shapes.e[body_b, c.edge],
     )
     delta, ddelta, point, n, t, v_t = kin
     m_star = 1.0 / (shapes.inv_mass[body_a] + shapes.inv_mass[body_b])
@@ -154,17 +184,18 @@ def contact_forces(
     force = lam[:, None] * n
     f_t = jnp.zeros_like(lam)
     stick = jnp.zeros_like(mask)
-    new_xi = jnp.zeros_like(xi)
+    new_xi = jnp.zeros_like(c.xi)
     if config.friction != "none":
         with jax.named_scope("friction"):
-            f_t, new_xi = friction_force(lam, v_t, xi, m_star, h, params, config)
+            f_t, new_xi = friction_force(lam, v_t, c.xi, m_star, h, params, config)
             f_t = jnp.where(mask, f_t, 0.0)
             new_xi = jnp.where(mask, new_xi, 0.0)
             stick = mask & (jnp.abs(f_t) < params.friction * lam)
             force = force + f_t[:, None] * t
     return ContactForces(
-        body_a, body_b, mask, point, n, jnp.where(mask, delta, 0.0), lam, f_t, force, new_xi, stick
-    )
+        body_a, body_b, mask, point, n, jnp.where(mask, delta, 0.0), lam, f_t, force, new_xi,
+        stick, c.pair,
+    )  # fmt: skip
 
 
 def body_loads(

@@ -9,6 +9,15 @@ rebuilds the same pytree: every leaf is bit-equal and the static configuration i
 so a loaded run continues exactly like the original. Only classes of this package are
 rebuilt; nothing is unpickled.
 
+**Checks on load.** The header also records the name (e.g. ``state.q``), shape and dtype of
+every array. :func:`load` compares each array it reads with that record and checks the
+shapes that must fit together (``state.t`` a scalar, ``state.q`` and ``state.v``
+``(n_grains, 3)``, every ``scene.shapes`` table ``(n_bodies, ...)``, the boundary motion
+``(n_bodies - n_grains, ...)``, scalar parameters). A truncated or damaged archive, or one
+whose arrays disagree with its header, raises ``ValueError`` naming the file and saying it is
+corrupt (and, for a mis-shaped array, the field with the expected and the found shape), so a
+bad file fails when it is read and not later inside a simulation.
+
 **Series files.** :func:`save_series` writes a run's metric series (name -> ``(T,)`` array,
 e.g. ``t`` and :func:`~jaxballast._metrics.series`) to ``.json`` (dtypes kept) or ``.csv``
 (read back as float64); values round-trip exactly, ``inf`` and ``nan`` included.
@@ -29,6 +38,7 @@ import json
 import math
 import os
 import tempfile
+import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -39,7 +49,7 @@ import numpy as np
 
 from ._config import Capacity, PhysicsConfig
 from ._scene import Scene
-from ._simulate import State
+from ._state import State
 
 __all__ = ["save", "load", "save_series", "load_series", "atomic_write", "FORMAT", "VERSION"]
 
@@ -116,22 +126,26 @@ def _class_name(obj) -> str:
     return f"{cls.__module__}:{cls.__qualname__}"
 
 
-def _encode(node, arrays: list[np.ndarray]):
-    """JSON description of `node`; array leaves are appended to `arrays` and referenced."""
+def _encode(node, arrays: list[np.ndarray], names: list[str], where: str):
+    """JSON description of `node` (found at `where`, e.g. ``state.contacts``); array leaves
+    are appended to `arrays`, their names to `names`, and referenced by index."""
     if isinstance(node, (jax.Array, np.ndarray)):
         arrays.append(np.asarray(node))
+        names.append(where)
         return {"array": len(arrays) - 1, "jax": isinstance(node, jax.Array)}
     if node is None or isinstance(node, (bool, int, float, str)):
         return {"value": _encode_scalar(node)}
     if dataclasses.is_dataclass(node):
-        fields = {f.name: _encode(getattr(node, f.name), arrays) for f in dataclasses.fields(node)}
-        return {"class": _class_name(node), "fields": fields}
-    if isinstance(node, tuple) and hasattr(node, "_fields"):  # NamedTuple
-        fields = {k: _encode(getattr(node, k), arrays) for k in node._fields}
-        return {"class": _class_name(node), "fields": fields}
-    if isinstance(node, (tuple, list)):
-        return {"sequence": [_encode(x, arrays) for x in node], "tuple": isinstance(node, tuple)}
-    raise TypeError(f"save: cannot store a {type(node).__name__} in a state file")
+        keys = [f.name for f in dataclasses.fields(node)]
+    elif isinstance(node, tuple) and hasattr(node, "_fields"):  # NamedTuple
+        keys = list(node._fields)
+    elif isinstance(node, (tuple, list)):
+        items = [_encode(x, arrays, names, f"{where}[{i}]") for i, x in enumerate(node)]
+        return {"sequence": items, "tuple": isinstance(node, tuple)}
+    else:
+        raise TypeError(f"save: cannot store a {type(node).__name__} in a state file")
+    fields = {k: _encode(getattr(node, k), arrays, names, f"{where}.{k}") for k in keys}
+    return {"class": _class_name(node), "fields": fields}
 
 
 def _encode_scalar(x):
@@ -144,10 +158,14 @@ def _decode_scalar(x):
     return float(x["float"]) if isinstance(x, dict) else x
 
 
+class _Refused(ValueError):
+    """A well-formed state file that names something :func:`load` will not build."""
+
+
 def _resolve(name: str) -> type:
     module, _, qualname = name.partition(":")
     if not (module == "jaxballast" or module.startswith("jaxballast.")):
-        raise ValueError(f"state file names class {name!r}, which is not part of jaxballast")
+        raise _Refused(f"state file names class {name!r}, which is not part of jaxballast")
     obj = importlib.import_module(module)
     for part in qualname.split("."):
         obj = getattr(obj, part)
@@ -173,6 +191,11 @@ def _build(cls: type, fields: dict):
     :mod:`equinox` unflattens them (no ``__init__``, which may convert values); plain
     dataclasses and named tuples through their constructors (which validate)."""
     if issubclass(cls, eqx.Module):
+        expected = {f.name for f in dataclasses.fields(cls)}
+        if set(fields) != expected:
+            raise TypeError(
+                f"{cls.__qualname__} has fields {sorted(expected)}; the file gives {sorted(fields)}"
+            )
         obj = object.__new__(cls)
         for k, v in fields.items():
             object.__setattr__(obj, k, v)
@@ -186,7 +209,7 @@ def _build(cls: type, fields: dict):
 # Scene + state files
 
 
-def _header(scene: Scene, state: State, tree, series_names) -> dict:
+def _header(scene: Scene, state: State, tree, series_names, arrays, names) -> dict:
     return {
         "format": FORMAT,
         "version": VERSION,
@@ -197,6 +220,10 @@ def _header(scene: Scene, state: State, tree, series_names) -> dict:
         "capacity": dataclasses.asdict(scene.capacity),
         "series": list(series_names),
         "tree": tree,
+        "arrays": [
+            {"name": n, "shape": list(a.shape), "dtype": str(a.dtype)}
+            for n, a in zip(names, arrays, strict=True)
+        ],
     }
 
 
@@ -225,18 +252,42 @@ def save(
 
     The write is atomic. **Returns:** the path written.
     """
-    if not isinstance(scene, Scene) or not isinstance(state, State):
+    if not isinstance(scene, Scene) or not _is_state(state):
         raise TypeError(
             f"save: expected a Scene and a State; got {type(scene).__name__}, "
             f"{type(state).__name__}"
         )
     arrays: list[np.ndarray] = []
-    tree = _encode((scene, state), arrays)
+    names: list[str] = []
+    parts = [_encode(scene, arrays, names, "scene"), _encode(state, arrays, names, "state")]
+    tree = {"sequence": parts, "tuple": True}
     series = {} if series is None else _check_series(series)
     entries = {f"a{i:04d}": a for i, a in enumerate(arrays)}
     entries.update({_SERIES_PREFIX + k: v for k, v in series.items()})
-    entries[_HEADER] = np.asarray(json.dumps(_header(scene, state, tree, series)))
+    header = _header(scene, state, tree, series, arrays, names)
+    entries[_HEADER] = np.asarray(json.dumps(header))
     return atomic_write(path, lambda f: np.savez(f, **entries), overwrite)
+
+
+def _is_state(state) -> bool:
+    """Whether `state` is a :class:`State` (or a module with exactly its fields)."""
+    if isinstance(state, State):
+        return True
+    fields = [f.name for f in dataclasses.fields(State)]
+    return isinstance(state, eqx.Module) and [f.name for f in dataclasses.fields(state)] == fields
+
+
+_ZIP_MAGIC = b"PK"
+
+_READ_ERRORS = (
+    zipfile.BadZipFile, OSError, EOFError, KeyError, IndexError, TypeError, AttributeError,
+    ImportError, ValueError, json.JSONDecodeError, UnicodeDecodeError,
+)  # fmt: skip
+"""What reading a damaged archive, entry or header may raise (zipfile, numpy, json)."""
+
+
+def _corrupt(path, what: str) -> ValueError:
+    return ValueError(f"{path} is corrupt: {what}")
 
 
 def _read_npz(path) -> tuple[dict, np.lib.npyio.NpzFile]:
@@ -246,10 +297,23 @@ def _read_npz(path) -> tuple[dict, np.lib.npyio.NpzFile]:
     try:
         data = np.load(path, allow_pickle=False)
     except Exception as err:  # noqa: BLE001 - any reader failure means "not our format"
+        with open(path, "rb") as f:
+            looks_zip = f.read(len(_ZIP_MAGIC)) == _ZIP_MAGIC
+        if looks_zip:  # an archive, but not a whole one (e.g. truncated)
+            raise _corrupt(path, f"not a readable .npz archive ({err})") from err
         raise ValueError(f"{path} is not a jaxballast state file (not an .npz archive)") from err
     if not isinstance(data, np.lib.npyio.NpzFile) or _HEADER not in data.files:
+        if isinstance(data, np.lib.npyio.NpzFile):
+            data.close()
         raise ValueError(f"{path} is not a jaxballast state file (no {_HEADER} entry)")
-    header = json.loads(str(data[_HEADER]))
+    try:
+        header = json.loads(str(data[_HEADER]))
+    except _READ_ERRORS as err:
+        data.close()
+        raise _corrupt(path, f"its header cannot be read ({err})") from err
+    if not isinstance(header, dict):
+        data.close()
+        raise _corrupt(path, "its header is not a JSON object")
     if header.get("format") != FORMAT:
         raise ValueError(f"{path} is not a jaxballast state file (format {header.get('format')!r})")
     if header.get("version") != VERSION:
@@ -272,20 +336,108 @@ def load(path) -> tuple[Scene, State]:
     """Read a file written by :func:`save`. **Returns:** ``(scene, state)``, every array leaf
     bit-equal to what was saved and the same static config.
 
-    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for a file that is not a
-    state file, has another format version, or holds float64 data while JAX runs in float32.
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` (naming the file) for a
+    file that is not a state file, has another format version, holds float64 data while JAX
+    runs in float32, or is corrupt: a damaged archive, or an array whose shape or dtype
+    disagrees with the header or with the scene (the message names the field, e.g.
+    ``state.q``, and the expected and found shapes).
     """
+    path = Path(path)
     header, data = _read_npz(path)
-    _check_dtype(path, header)
     with data:
-        arrays = [data[f"a{i:04d}"] for i in range(_count_arrays(data))]
-    scene, state = _decode(header["tree"], arrays)
-    _check_static(path, header, scene)
+        try:
+            _check_dtype(path, header)
+            arrays = [data[f"a{i:04d}"] for i in range(_count_arrays(data))]
+        except _READ_ERRORS as err:
+            if _names(err, path):
+                raise
+            raise _corrupt(path, f"an array cannot be read ({type(err).__name__}: {err})") from err
+    _check_arrays(path, header, arrays)
+    try:
+        scene, state = _decode(header["tree"], arrays)
+        _check_static(path, header, scene)
+    except _Refused as err:
+        raise ValueError(f"{path}: {err}") from None
+    except (*_READ_ERRORS, RuntimeError) as err:
+        if _names(err, path):
+            raise
+        raise _corrupt(path, f"its tree cannot be rebuilt ({type(err).__name__}: {err})") from err
+    if not isinstance(scene, Scene) or not _is_state(state):
+        raise _corrupt(path, f"it holds a {type(scene).__name__} and a {type(state).__name__}")
+    _check_shapes(path, scene, state)
     return scene, state
+
+
+def _names(err: BaseException, path) -> bool:
+    """Whether `err` is one of this module's errors about `path` (pass it on unchanged)."""
+    return isinstance(err, ValueError) and str(err).startswith(str(path))
 
 
 def _count_arrays(data) -> int:
     return sum(1 for k in data.files if k.startswith("a") and k[1:].isdigit())
+
+
+def _shape_text(shape) -> str:
+    return str(tuple(int(n) for n in shape))
+
+
+def _check_arrays(path, header, arrays: list[np.ndarray]):
+    """Compare every array read with the name, shape and dtype the header records for it."""
+    if "arrays" not in header:  # written before the header recorded them; shapes checked later
+        return
+    records = header["arrays"]
+    if not isinstance(records, list) or len(records) != len(arrays):
+        n = len(records) if isinstance(records, list) else "?"
+        raise _corrupt(path, f"the header lists {n} arrays, the archive holds {len(arrays)}")
+    for i, (rec, a) in enumerate(zip(records, arrays, strict=True)):
+        try:
+            name, shape, dtype = str(rec["name"]), tuple(rec["shape"]), str(rec["dtype"])
+        except (KeyError, TypeError) as err:
+            raise _corrupt(path, f"the header's record of array a{i:04d} is malformed") from err
+        if a.shape != shape:
+            raise _corrupt(
+                path, f"{name} has shape {_shape_text(a.shape)}, expected {_shape_text(shape)}"
+            )
+        if str(a.dtype) != dtype:
+            raise _corrupt(path, f"{name} has dtype {a.dtype}, expected {dtype}")
+
+
+def _check_shapes(path, scene: Scene, state):
+    """Check the shapes that must fit together, whatever the header says."""
+    n = scene.n_grains
+
+    def expect(name, a, shape):
+        found = np.shape(a)
+        fits = len(found) == len(shape) and all(
+            e is None or e == f for e, f in zip(shape, found, strict=True)
+        )
+        if not fits:
+            want = "(" + ", ".join("*" if e is None else str(e) for e in shape)
+            want += ",)" if len(shape) == 1 else ")"
+            raise _corrupt(path, f"{name} has shape {_shape_text(found)}, expected {want}")
+
+    expect("state.t", state.t, ())
+    expect("state.q", state.q, (n, 3))
+    expect("state.v", state.v, (n, 3))
+    rho = scene.shapes.rho
+    expect("scene.shapes.rho", rho, (None, None, 2))
+    n_bodies, n_vertices = np.shape(rho)[:2]
+    if n_bodies < n:
+        raise _corrupt(path, f"scene.shapes has {n_bodies} bodies, fewer than {n} grains")
+    for f in dataclasses.fields(scene.shapes):
+        a = getattr(scene.shapes, f.name)
+        lead = (n_bodies, n_vertices)[: max(1, min(2, np.ndim(a)))]
+        expect(f"scene.shapes.{f.name}", a, lead + (None,) * max(0, np.ndim(a) - len(lead)))
+    b = n_bodies - n
+    motion = {"pose0": (b, 3), "amplitude": (b, 3), "t_start": ()}
+    for f in dataclasses.fields(scene.motion):
+        a = getattr(scene.motion, f.name)
+        if isinstance(a, (jax.Array, np.ndarray)):
+            expect(f"scene.motion.{f.name}", a, motion.get(f.name, (b,)))
+    for f in dataclasses.fields(scene.params):
+        a = getattr(scene.params, f.name)
+        if isinstance(a, (jax.Array, np.ndarray)):
+            expect(f"scene.params.{f.name}", a, ())
 
 
 def _check_static(path, header, scene: Scene):
@@ -295,7 +447,7 @@ def _check_static(path, header, scene: Scene):
         and Capacity(**header["capacity"]) == scene.capacity
     )
     if not same:
-        raise ValueError(f"{path}: the header and the stored scene disagree (corrupt file?)")
+        raise _corrupt(path, "the header and the stored scene disagree")
 
 
 # --------------------------------------------------------------------------------------------
@@ -366,7 +518,11 @@ def load_series(path) -> dict[str, np.ndarray]:
     if suffix == ".npz":
         header, data = _read_npz(path)
         with data:
-            return {k: data[_SERIES_PREFIX + k] for k in header["series"]}
+            try:
+                return {k: data[_SERIES_PREFIX + k] for k in header["series"]}
+            except _READ_ERRORS as err:
+                what = f"a series cannot be read ({type(err).__name__}: {err})"
+                raise _corrupt(path, what) from err
     if suffix == ".json":
         return _read_series_json(path)
     if suffix == ".csv":

@@ -1,305 +1,732 @@
-"""Entry points: the state, a pure ``solve`` (jit, vmap, grad, jvp) and a checked ``simulate``
-that raises clear errors and grows overflowing buffers.
+"""The one run driver: a pure :func:`solve` for every solver (jit, vmap, grad, jvp) and a
+checked :func:`simulate` that runs it in chunks, grows overflowing buffers, raises clear
+errors and warns.
 
-Stepping goes through ``diffrax.diffeqsolve`` with our own solver classes, so saving, the
-progress meter, the "stop when settled" event and checkpointed adjoints come from diffrax.
+Every solver goes through the same ``diffrax.diffeqsolve`` call, the same save grid and the
+same :class:`~jaxballast.Solution` layout:
+
+- the grain integrators (:class:`SemiImplicitEuler`, :class:`Park`) carry their contact
+  state (and Park its step history) as diffrax's solver state, which ends up in
+  ``solution.final.contacts`` so that a continued run goes on exactly;
+- any other diffrax solver (e.g. ``diffrax.Kvaerno5()``) integrates the ODE
+  ``q' = v, v' = M^-1 F(q, v, t)`` with the contacts found afresh at every evaluation. That
+  is the exact equation only for friction without history (``PhysicsConfig.friction``
+  ``"regularized"`` or ``"none"``), which it requires: a reference solution for small scenes.
+
+Durations are traced: a run of another length reuses the compiled program, whose static
+``max_steps`` is rounded up to a power of two. Memory does not grow with the number of
+steps: only the ``n_saves`` snapshots are stored.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float
 
-from ._config import Params
-from ._contacts import ContactState, Flags, init_contacts, resize_contacts, update_contacts
-from ._dynamics import Kin, Status, accelerations, all_bodies, kinetic_energy, loads
-from ._forces import ContactForces
+from . import metrics as _m
+from ._contacts import Flags, init_contacts, overflowed, resize_contacts
+from ._dynamics import accelerations, fresh_loads, kinetic_energy, observe
 from ._scene import Scene
-from .integrators import SemiImplicitEuler
+from ._state import (
+    HARD,
+    Kin,
+    Observed,
+    Run,
+    Settle,
+    SimulationError,
+    Solution,
+    State,
+    Status,
+    decode_status,
+    encode_status,
+)
+from .integrators import GrainSolver, Park, SemiImplicitEuler
 
 __all__ = [
-    "State", "Settle", "Solution", "Run", "initial_state", "solve", "simulate", "stable_step",
-    "contacts_of", "boundary_reactions", "SimulationError",
-]
+    "initial_state", "solve", "simulate", "stable_step", "park_solve", "reference_solve",
+    "reference_simulate", "Interrupted", "REFERENCE_FRICTION",
+]  # fmt: skip
+
+REFERENCE_FRICTION = ("regularized", "none")  # friction laws without history
 
 
-class State(eqx.Module):
-    """A snapshot of a simulation: time `t` (s), grain poses `q` and velocities `v`
-    ``(grains, 3)``, and the :class:`ContactState` (neighbour list, friction history, flags)."""
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C stopped :func:`simulate` between two chunks. `state` is the state at the end of
+    the last completed chunk (a valid state: continue from it), `scene` the scene it needs."""
 
-    t: Float[Array, ""]
-    q: Float[Array, "grains 3"]
-    v: Float[Array, "grains 3"]
-    contacts: ContactState
+    def __init__(self, message, scene=None, state=None):
+        super().__init__(message)
+        self.scene, self.state = scene, state
 
 
 @eqx.filter_jit
 def initial_state(scene: Scene, q, v=None, t=0.0) -> State:
-    """The state at time ``t`` for grain poses ``q`` and velocities ``v`` (default at rest)."""
+    """The state at time ``t`` (s) for grain poses ``q`` and velocities ``v`` ``(grains,
+    3)`` (default at rest)."""
     q = jnp.asarray(q, dtype=float)
     v = jnp.zeros_like(q) if v is None else jnp.asarray(v, dtype=q.dtype)
     return State(jnp.asarray(t, q.dtype), q, v, init_contacts(scene, q))
 
 
-@dataclasses.dataclass(frozen=True)
-class Settle:
-    """Stop when the grains have settled: kinetic energy below `kinetic_energy` (J per m) at
-    a time at least `min_time` (s) after the start of the solve."""
-
-    kinetic_energy: float
-    min_time: float = 0.05
-
-    def __post_init__(self):
-        if not (math.isfinite(self.kinetic_energy) and self.kinetic_energy > 0):
-            raise ValueError(
-                "Settle.kinetic_energy must be a finite energy > 0 (J/m); "
-                f"got {self.kinetic_energy!r}"
-            )
-        if not (math.isfinite(self.min_time) and self.min_time >= 0):
-            raise ValueError(f"Settle.min_time must be >= 0 (s); got {self.min_time!r}")
+# --------------------------------------------------------------------------------------------
+# Argument checks (concrete values; traced ones pass)
 
 
-class Solution(eqx.Module):
-    """What :func:`solve` returns. `ts` ``(T,)`` saved times (``inf`` past an early stop),
-    `q`, `v` ``(T, grains, 3)``; `final` the :class:`State` at the end; `status` the
-    :class:`Status` bits; `settled` whether the settle event stopped the solve; `steps`."""
-
-    ts: Float[Array, " T"]
-    q: Float[Array, "T grains 3"]
-    v: Float[Array, "T grains 3"]
-    final: State
-    status: Int[Array, ""]
-    settled: Bool[Array, ""]
-    steps: Int[Array, ""]
+def _concrete(x) -> float | None:
+    """``float(x)`` for a concrete scalar (Python, numpy or JAX), None for a tracer."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        raise TypeError(f"expected a real scalar; got {x!r}") from None
 
 
-def _vector_field(t, y: Kin, scene: Scene):
-    """``(v, a)`` with the contacts found from scratch and no friction history: diffrax's
-    step-size initialisation, and the ODE of :func:`reference_solve` (exact there, since it
-    needs friction without history)."""
-    cs = init_contacts(scene, y.q)
-    load, _, _, _ = loads(scene, t, y.q, y.v, cs, jnp.zeros((), y.q.dtype))
-    return Kin(y.v, accelerations(scene, load), jnp.zeros_like(y.status))
+def _check_time(name, value, allow_zero=False) -> float | None:
+    v = _concrete(value)
+    if v is not None and not (math.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be a finite time {bound} (s); got {value!r}")
+    return v
 
 
-def _events(scene: Scene, t0, settle: Settle | None):
-    stop_on_status = lambda t, y, args, **kw: (y.status.astype(jnp.int32) & Status.HARD) > 0
-    if settle is None:
-        return diffrax.Event(stop_on_status)
-    ke, t_min = settle.kinetic_energy, settle.min_time
-    settled = lambda t, y, args, **kw: (t >= t0 + t_min) & (kinetic_energy(args, y.v) < ke)
-    return diffrax.Event([stop_on_status, settled])
+def _check_args(scene, state, duration, dt, n_saves, solver):
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene must be a jaxballast Scene; got {type(scene).__name__}")
+    if not isinstance(state, State):
+        raise TypeError(f"state must be a jaxballast State; got {type(state).__name__}")
+    shape = tuple(jnp.shape(state.q))
+    if shape[-2:] != (scene.n_grains, 3) or tuple(jnp.shape(state.v)) != shape:
+        raise ValueError(
+            f"state.q and state.v must have shape ({scene.n_grains}, 3); got {shape} and "
+            f"{tuple(jnp.shape(state.v))}"
+        )
+    d = _check_time("duration", duration)
+    h = _check_time("dt", dt)
+    if d is not None and h is not None and h > d * (1 + 1e-12):
+        raise ValueError(f"dt must be <= duration; got dt={h:g} s > duration={d:g} s")
+    if not (isinstance(n_saves, int) and not isinstance(n_saves, bool) and n_saves >= 0):
+        raise ValueError(f"n_saves must be an integer >= 0; got {n_saves!r}")
+    if not isinstance(solver, GrainSolver) and scene.config.friction not in REFERENCE_FRICTION:
+        raise ValueError(
+            f"{type(solver).__name__} integrates an ODE without friction history: "
+            f"PhysicsConfig.friction must be one of {REFERENCE_FRICTION}; got "
+            f"{scene.config.friction!r} (use scene.with_config(friction='regularized'))"
+        )
+    return d, h
+
+
+def _bucket(n: int) -> int:
+    """``n`` rounded up to a power of two (at least 16): nearby durations share a program."""
+    return max(16, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
+
+
+def _max_steps(max_steps, d, h, adaptive: bool) -> int:
+    if max_steps is not None:
+        if not (isinstance(max_steps, int) and max_steps >= 1):
+            raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}")
+        return max_steps
+    if d is None or h is None:
+        raise ValueError("a traced duration or dt needs an explicit (static) max_steps")
+    n = max(1, round(d / h))
+    return _bucket(4 * n + 16) if adaptive else _bucket(n + 1)
+
+
+# --------------------------------------------------------------------------------------------
+# The pure driver
 
 
 def solve(
     scene: Scene,
     state: State,
-    n_steps: int,
-    dt,
+    duration,
+    dt=None,
     *,
-    n_saves: int = 0,
-    settle: Settle | None = None,
     solver: diffrax.AbstractSolver | None = None,
+    n_saves: int = 0,
+    series: bool = False,
+    settle: Settle | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    dt0="dt",
+    max_steps: int | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
     progress: bool = False,
-    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
-    max_steps: int | None = None,
 ) -> Solution:
-    """Integrate ``n_steps`` fixed steps of ``dt`` (s) from ``state``. Pure and jit-compiled:
-    ``jax.vmap`` it over a batch of scenes and states, differentiate it with ``jax.grad``
-    (checkpointed adjoint, the default) or ``jax.jvp`` (pass ``diffrax.ForwardMode()``).
+    """Integrate ``duration`` seconds from ``state``. Pure and jit-compiled: ``jax.vmap``
+    it over batches of scenes and states, differentiate it with ``jax.grad`` (checkpointed
+    adjoint, the default) or ``jax.jvp`` (``adjoint=diffrax.ForwardMode()``).
 
-    ``n_saves`` evenly spaced snapshots are saved over the run (the final state is always
-    returned). Failures are values: check ``status`` (or use :func:`simulate`, which does).
-    The solve stops early on a hard :class:`Status` bit (overflow, non-finite state); an
-    implicit solver's Newton failures are counted in ``status`` and the solve goes on.
-    A solver with a ``wrap_contacts(scene, state, dt)`` method (e.g. ``Park``) builds its own
-    solver state from ``state``; the returned ``final.contacts`` is always a
-    :class:`ContactState`. ``dt`` is traced: a new value does not recompile.
+    **Arguments:**
 
-    An adaptive `stepsize_controller` (default ``diffrax.ConstantStepSize()``; e.g.
-    ``diffrax.PIDController`` with ``Park``) integrates to ``t0 + n_steps dt`` starting
-    with step ``dt``, in at most `max_steps` steps, accepted and rejected (default
-    ``n_steps + 1``); ``steps`` counts both.
+    - `scene`, `state`: what to run and where to start (``state.contacts`` may be a plain
+      :class:`~jaxballast.ContactState` or a solver's own state from an earlier run, which
+      is continued as it is).
+    - `duration` (s, traced): the run ends at ``t0 + n dt``, ``n = round(duration / dt)``.
+    - `dt` (s, traced): the fixed step, the unit of the save grid and, for an adaptive
+      controller, its first step. Default :func:`stable_step` of the scene.
+    - `solver`: :class:`SemiImplicitEuler` (default), :class:`Park`, or any diffrax solver
+      (a reference ODE solve; needs friction without history and an adaptive controller,
+      by default ``diffrax.PIDController(1e-6, 1e-8)`` with steps capped at ``1 / k_c``).
+    - `n_saves` (static): snapshots at steps ``round(n (i + 1) / n_saves)``, ``i <
+      n_saves``, of the grid ``t0 + k dt``: the same times for every solver.
+    - `series` (static): also save :func:`jaxballast.metrics.snapshot_series` at those
+      times (energies, speeds, bed height and porosity when the scene has a container,
+      boundary reactions, contact count, largest and mean force, coordination) in
+      ``solution.series``. The contact quantities are those of the forces the step saved
+      at evaluated (the explicit scheme evaluates them at the start of its step).
+    - `settle`: stop once the kinetic energy is below :attr:`Settle.kinetic_energy`, at
+      least :attr:`Settle.min_time` after ``t0``.
+    - `stepsize_controller`: default ``diffrax.ConstantStepSize()`` for the grain solvers.
+    - `dt0`: the adaptive controller's first step (default `dt`; ``None`` lets diffrax
+      choose).
+    - `max_steps` (static): steps allowed, accepted and rejected; default the number of
+      steps (four times that for an adaptive controller) rounded up to a power of two.
+
+    Failures are values (check ``solution.status`` or use :func:`simulate`): the solve
+    stops early on overflow, a non-finite state or a solver that cannot go on
+    (:data:`~jaxballast.Status` bits); Park's Newton failures are counted and it goes on.
     """
-    dt = jnp.asarray(dt, jnp.asarray(state.q).dtype)
+    solver = SemiImplicitEuler() if solver is None else solver
+    if dt is None:
+        dt = stable_step(scene)
+    d, h = _check_args(scene, state, duration, dt, n_saves, solver)
+    if series and n_saves == 0:
+        raise ValueError("series=True needs n_saves >= 1 (the series are saved at those times)")
+    grain = isinstance(solver, GrainSolver)
+    if stepsize_controller is None and not grain:
+        stepsize_controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
+    adaptive = stepsize_controller is not None and not isinstance(
+        stepsize_controller, diffrax.ConstantStepSize
+    )
+    steps = _max_steps(max_steps, d, h, adaptive)
+    n_columns = None
+    if series and getattr(scene, "container", None) is not None:
+        n_columns = _m.bed_columns(scene)
+    dtype = jnp.asarray(state.q).dtype
+    first = dt if isinstance(dt0, str) else dt0
     return _solve(
-        scene, state, n_steps, dt, n_saves=n_saves, settle=settle, solver=solver,
-        adjoint=adjoint, progress=progress, stepsize_controller=stepsize_controller,
-        max_steps=max_steps,
+        scene, state, jnp.asarray(duration, dtype), jnp.asarray(dt, dtype),
+        None if first is None else jnp.asarray(first, dtype), None, solver=solver,
+        n_saves=n_saves, series=series, n_columns=n_columns, settle=settle,
+        controller=stepsize_controller, max_steps=steps, adjoint=adjoint, progress=progress,
+        adaptive=adaptive,
     )  # fmt: skip
+
+
+def save_times(t0, dt, n, n_saves: int):
+    """The save grid ``t0 + dt round(n (i + 1) / n_saves)``, ``i < n_saves`` (``(n_saves,)``;
+    ``n`` the number of steps, traced)."""
+    k = jnp.round(n * jnp.arange(1, n_saves + 1, dtype=dt.dtype) / n_saves)
+    return t0 + dt * k
 
 
 @eqx.filter_jit
 def _solve(
-    scene, state, n_steps, dt, *, n_saves, settle, solver, adjoint, progress,
-    stepsize_controller=None, max_steps=None,
+    scene, state, duration, dt, dt0, save_ts, *, solver, n_saves, series, n_columns, settle,
+    controller, max_steps, adjoint, progress, adaptive, t_origin=None,
 ):  # fmt: skip
-    solver = SemiImplicitEuler() if solver is None else solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    wrap = getattr(solver, "wrap_contacts", None)
-    solver_state = state.contacts if wrap is None else wrap(scene, state, dt)
+    grain = isinstance(solver, GrainSolver)
     t0 = state.t
-    t1 = t0 + n_steps * dt
-    ts = t0 + dt * _save_steps(n_steps, n_saves) if n_saves else None
-    subs = [diffrax.SubSaveAt(t1=True)] + ([diffrax.SubSaveAt(ts=ts)] if n_saves else [])
-    saveat = diffrax.SaveAt(subs=subs, solver_state=True)
-    meter = diffrax.TqdmProgressMeter(max(1, n_steps // 100)) if progress else None
-    controller, dt0 = fixed_grid(t0, dt, n_steps, stepsize_controller)
+    n = jnp.maximum(jnp.round(duration / dt), 1.0)
+    t1 = t0 + n * dt
+    if save_ts is None and n_saves:
+        save_ts = save_times(t0, dt, n, n_saves)
+    elif n_saves:  # a chunk of simulate: the global grid, clipped to this chunk
+        save_ts = jnp.clip(save_ts, t0, t1)
+    obs0 = _zero_obs(scene, state.q.dtype) if (series and grain) else None
+    y0 = Kin(state.q, state.v, encode_status(0).astype(state.q.dtype), obs0)
+    fn = _series_fn(scene, n_columns, fresh=not grain)
+    subs = [diffrax.SubSaveAt(t1=True)]
+    if n_saves:
+        subs.append(diffrax.SubSaveAt(ts=save_ts))
+        if series:
+            subs.append(diffrax.SubSaveAt(ts=save_ts, fn=fn))
+    saveat = diffrax.SaveAt(subs=subs, solver_state=grain)
+    meter = diffrax.NoProgressMeter()
+    if progress:
+        meter = diffrax.TqdmProgressMeter(refresh_steps=max(1, max_steps // 200))
+    origin = t0 if t_origin is None else t_origin
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_vector_field),
+        diffrax.ODETerm(vector_field),
         solver,
         t0,
         t1,
-        dt0,
-        Kin(state.q, state.v, jnp.zeros((), state.q.dtype)),
+        dt0 if adaptive else dt,
+        y0,
         args=scene,
         saveat=saveat,
-        stepsize_controller=controller,
-        max_steps=n_steps + 1 if max_steps is None else max_steps,
-        solver_state=solver_state,
-        event=_events(scene, t0, settle),
+        stepsize_controller=diffrax.ConstantStepSize() if controller is None else controller,
+        max_steps=max_steps,
+        solver_state=solver.start(scene, state, dt) if grain else None,
+        event=_events(scene, origin, settle, grain),
         throw=False,
-        adjoint=adjoint,
-        progress_meter=diffrax.NoProgressMeter() if meter is None else meter,
+        adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
+        progress_meter=meter,
     )
+    return _solution(scene, solver, sol, n_saves, series, adaptive, grain)
+
+
+def vector_field(t, y: Kin, scene: Scene) -> Kin:
+    """``(v, a)`` with the contacts found from scratch and no friction history: the ODE of a
+    reference solve (exact there, since it needs friction without history) and diffrax's
+    step-size initialisation."""
+    cs = init_contacts(scene, y.q)
+    load = fresh_loads(scene, t, y.q, y.v, cs, jnp.zeros((), y.q.dtype))[0]
+    zero = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)
+    return Kin(y.v, accelerations(scene, load), jnp.zeros_like(y.status), zero(y.obs))
+
+
+def _zero_obs(scene: Scene, dtype) -> Observed:
+    z = jnp.zeros((), dtype)
+    return Observed(jnp.zeros((scene.n_boundaries, 3), dtype), z, z, z, z)
+
+
+def fresh_observation(scene: Scene, t, q, v) -> Observed:
+    """The contact quantities at ``(t, q, v)`` with contacts found from scratch (exact for
+    friction without history)."""
+    cs = init_contacts(scene, q)
+    _, cf, reactions, _, _ = fresh_loads(scene, t, q, v, cs, jnp.zeros((), q.dtype))
+    return observe(scene, cf, reactions)
+
+
+def _series_fn(scene: Scene, n_columns, fresh: bool):
+    def fn(t, y: Kin, args):
+        obs = fresh_observation(scene, t, y.q, y.v) if fresh else y.obs
+        return _m.snapshot_series(scene, t, y.q, y.v, obs, n_columns)
+
+    return fn
+
+
+def _events(scene: Scene, origin, settle: Settle | None, grain: bool):
+    hard = int(HARD)
+    if grain:
+        stop = lambda t, y, args, **kw: (decode_status(y.status) & hard) > 0
+    else:
+        stop = lambda t, y, args, **kw: _reference_stop(scene, t, y)
+    if settle is None:
+        return diffrax.Event(stop)
+    ke, t_min = settle.kinetic_energy, settle.min_time
+    settled = lambda t, y, args, **kw: (t >= origin + t_min) & (kinetic_energy(scene, y.v) < ke)
+    return diffrax.Event([stop, settled])
+
+
+def _fresh_flags(scene: Scene, t, q, v) -> Flags:
+    """Buffer sizes needed to find the contacts at ``(t, q)`` from scratch."""
+    cs = init_contacts(scene, q)
+    return fresh_loads(scene, t, q, v, cs, jnp.zeros((), q.dtype))[4].flags
+
+
+def _finite(q, v):
+    return jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(v))
+
+
+def _reference_stop(scene, t, y: Kin):
+    """Stop a reference solve at the first accepted step whose state overflows a buffer or is
+    not finite (later steps would integrate wrong forces)."""
+    return overflowed(scene, _fresh_flags(scene, t, y.q, y.v)) | ~_finite(y.q, y.v)
+
+
+def _code(result) -> jax.Array:
+    return jnp.asarray(result._value, jnp.int32)
+
+
+def _result_bits(result, adaptive: bool):
+    code = _code(result)
+    ok = (code == _code(diffrax.RESULTS.successful)) | (
+        code == _code(diffrax.RESULTS.event_occurred)
+    )
+    capped = code == _code(diffrax.RESULTS.max_steps_reached)
+    fixed_cap = capped & (not adaptive)
+    bits = jnp.where(fixed_cap, int(Status.STEPS), jnp.where(ok, 0, int(Status.SOLVER)))
+    return bits.astype(jnp.int32)
+
+
+def _solution(scene, solver, sol, n_saves, series, adaptive, grain) -> Solution:
     final_y = jax.tree_util.tree_map(lambda a: a[0], sol.ys[0])
-    contacts = getattr(sol.solver_state, "contacts", sol.solver_state)
-    final = State(sol.ts[0][0], final_y.q, final_y.v, contacts)
-    settled = jnp.zeros((), bool)
-    if settle is not None:
-        settled = jnp.asarray(sol.event_mask[1])
-    empty = lambda tree: jax.tree_util.tree_map(lambda a: a[:0], tree)
-    saved_t, saved = (sol.ts[1], sol.ys[1]) if n_saves else (sol.ts[0][:0], empty(sol.ys[0]))
+    t_final = sol.ts[0][0]
+    if n_saves:
+        ts, saved = sol.ts[1], sol.ys[1]
+    else:
+        ts, saved = sol.ts[0][:0], jax.tree_util.tree_map(lambda a: a[:0], sol.ys[0])
+    status = decode_status(final_y.status) | _result_bits(sol.result, adaptive)
+    stats = dict(
+        accepted=sol.stats["num_accepted_steps"], rejected=sol.stats["num_rejected_steps"]
+    )
+    if grain:
+        contacts = sol.solver_state
+        if isinstance(solver, Park):
+            stats.update(newton_iters=contacts.total_iters, newton_failed=contacts.failed)
+    else:
+        flags, finite = _checked_flags(scene, t_final, final_y, ts, saved)
+        contacts = eqx.tree_at(lambda c: c.flags, init_contacts(scene, final_y.q), flags)
+        status = status | jnp.where(overflowed(scene, flags), int(Status.OVERFLOW), 0)
+        status = status | jnp.where(finite, 0, int(Status.NONFINITE))
     return Solution(
-        ts=saved_t,
+        ts=ts,
         q=saved.q,
         v=saved.v,
-        final=final,
-        status=final_y.status.astype(jnp.int32),
-        settled=settled,
+        series=sol.ys[2] if series else {},
+        final=State(t_final, final_y.q, final_y.v, contacts),
+        status=status.astype(jnp.int32),
+        settled=jnp.asarray(sol.event_mask[1]) if isinstance(sol.event_mask, list | tuple)
+        and len(sol.event_mask) > 1 else jnp.zeros((), bool),
         steps=sol.stats["num_steps"],
+        stats=stats,
     )
 
 
-def fixed_grid(t0, dt, n_steps: int, controller=None):
-    """The step-size controller and ``dt0`` for ``diffrax.diffeqsolve``: `controller` with
-    first step ``dt`` when one is given, else ``diffrax.StepTo`` on the grid ``t0 + k dt``,
-    ``k = 0..n_steps``: exactly ``n_steps`` steps of ``dt``. (``ConstantStepSize`` adds
-    ``dt`` to ``t`` step by step, and the round-off can leave a last step of ~1e-16 s, which
-    an implicit method's history would be resampled to.)"""
-    if controller is not None:
-        return controller, dt
-    return diffrax.StepTo(ts=t0 + dt * jnp.arange(n_steps + 1, dtype=dt.dtype)), None
+def _checked_flags(scene: Scene, t_final, final_y: Kin, ts, saved: Kin):
+    """The largest buffer sizes needed over the saved states that were reached and the final
+    state (vmapped), and whether all of those are finite: a reference solve finds its
+    contacts afresh at every evaluation and keeps no flags of its own."""
+    reached = jnp.isfinite(ts)
+    pick = lambda a, b: jnp.where(reached.reshape((-1,) + (1,) * (a.ndim - 1)), a, b[None])
+    q = jnp.concatenate([pick(saved.q, final_y.q), final_y.q[None]])
+    v = jnp.concatenate([pick(saved.v, final_y.v), final_y.v[None]])
+    t = jnp.concatenate([jnp.where(reached, ts, t_final), t_final[None]])
+    flags = jax.vmap(_fresh_flags, in_axes=(None, 0, 0, 0))(scene, t, q, v)
+    return jax.tree_util.tree_map(lambda a: jnp.max(a, axis=0), flags), _finite(q, v)
 
 
-def _save_steps(n_steps: int, n_saves: int) -> np.ndarray:
-    """Step counts ``round(n_steps (i + 1) / n_saves)``, ``i < n_saves``, of the evenly spaced
-    snapshots ``(n_saves,)``: the last one is the end of the run."""
-    return np.round(n_steps * np.arange(1, n_saves + 1) / n_saves)
+def _reference_controller(scene, rtol, atol, dtmin, dtmax):
+    """PI step control up to `dtmax` (s; default ``1 / max k_c``: at least two steps per
+    contact period, and a move per step well inside the sensitivity zone, so a high-order
+    step in free flight cannot put its stages past a thin wall, where no force acts); the
+    step is forced at `dtmin` when one is given."""
+    if dtmax is None:
+        dtmax = 1.0 / jnp.max(jnp.asarray(scene.params.k_c))
+    return diffrax.PIDController(
+        rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.3, dtmin=dtmin, dtmax=dtmax,
+        force_dtmin=dtmin is not None,
+    )  # fmt: skip
 
 
-class Run(eqx.Module):
-    """A checked run: the :class:`Scene` it used (capacities may have grown), the
-    :class:`Solution`, and the number of retries after buffer overflow."""
-
-    scene: Scene
-    solution: Solution
-    retries: int = eqx.field(static=True)
-
-    @property
-    def final(self) -> State:
-        return self.solution.final
+# --------------------------------------------------------------------------------------------
+# Thin aliases
 
 
-class SimulationError(RuntimeError):
-    """A run could not be completed (non-finite state, buffers that would not fit)."""
+def park_solve(scene, state, n_steps: int, dt, *, solver: Park | None = None, **kw):
+    """``n_steps`` Park steps of ``dt`` (s): ``solve(scene, state, n_steps * dt, dt,
+    solver=Park(), ...)``. **Returns:** ``(solution, park)`` with ``park`` the final
+    :class:`~jaxballast.ParkState` (also ``solution.final.contacts``)."""
+    dtype = jnp.asarray(state.q).dtype
+    duration = jnp.asarray(n_steps, dtype) * jnp.asarray(dt, dtype)
+    if kw.get("max_steps") is None:
+        adaptive = kw.get("stepsize_controller") is not None
+        kw["max_steps"] = _bucket(4 * n_steps + 16) if adaptive else _bucket(n_steps + 1)
+    sol = solve(scene, state, duration, dt, solver=Park() if solver is None else solver, **kw)
+    return sol, sol.final.contacts
+
+
+def reference_solve(
+    scene, state, t_end, *, rtol=1e-6, atol=1e-8, dt0=None, n_saves: int = 0,
+    max_steps: int = 200_000, solver=None, adjoint=None, dtmin=None, dtmax=None,
+    series: bool = False,
+):  # fmt: skip
+    """A reference solution from ``state`` to ``t_end`` (s) with an adaptive diffrax solver
+    (default ``diffrax.Kvaerno5()``) under ``diffrax.PIDController(rtol, atol)``, steps
+    capped at `dtmax` (default ``1 / k_c``) and forced at `dtmin` when given. A thin alias
+    of :func:`solve`; the save grid splits ``t_end - state.t`` into 1024 units.
+    **Returns:** ``(solution, stats)`` (``stats`` also in ``solution.stats``)."""
+    for name, val in (("rtol", rtol), ("atol", atol)):
+        v = _concrete(val)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be finite and > 0; got {val!r}")
+    for name, val in (("dt0", dt0), ("dtmin", dtmin), ("dtmax", dtmax)):
+        if val is not None:
+            _check_time(name, val)
+    t0, t1 = _concrete(state.t), _concrete(t_end)
+    if t1 is not None and not math.isfinite(t1):
+        raise ValueError(f"t_end must be a finite time (s); got {t_end!r}")
+    if t0 is not None and t1 is not None and not t1 > t0:
+        raise ValueError(f"t_end must be > state.t = {t0:g} s; got t_end = {t1:g} s")
+    duration = jnp.asarray(t_end) - state.t
+    controller = _reference_controller(scene, rtol, atol, dtmin, dtmax)
+    sol = solve(
+        scene, state, duration, duration / 1024, solver=diffrax.Kvaerno5() if solver is None
+        else solver, n_saves=n_saves, series=series, stepsize_controller=controller,
+        dt0=dt0, max_steps=max_steps, adjoint=adjoint,
+    )  # fmt: skip
+    stats = dict(sol.stats, steps=sol.steps)
+    return sol, stats
+
+
+def reference_simulate(scene, state, t_end: float, **kw):
+    """:func:`reference_solve`, checked as :func:`simulate` checks (grows buffers, raises
+    :class:`SimulationError` on a non-finite state or a solve that did not reach
+    ``t_end``). **Returns:** ``(run, stats)``."""
+    rtol, atol = kw.pop("rtol", 1e-6), kw.pop("atol", 1e-8)
+    dtmin, dtmax = kw.pop("dtmin", None), kw.pop("dtmax", None)
+    solver = kw.pop("solver", None)
+    controller = _reference_controller(scene, rtol, atol, dtmin, dtmax)
+    t0 = float(state.t)
+    run = simulate(
+        scene, state, float(t_end) - t0, (float(t_end) - t0) / 1024,
+        solver=diffrax.Kvaerno5() if solver is None else solver,
+        stepsize_controller=controller, chunk_steps=1024, **kw,
+    )  # fmt: skip
+    return run, dict(run.solution.stats, steps=run.solution.steps)
+
+
+# --------------------------------------------------------------------------------------------
+# The checked driver
 
 
 def simulate(
     scene: Scene,
     state: State,
     duration: float,
-    dt: float,
+    dt: float | None = None,
     *,
-    n_saves: int = 0,
-    settle: Settle | None = None,
     solver: diffrax.AbstractSolver | None = None,
+    n_saves: int = 0,
+    series: bool = False,
+    settle: Settle | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    dt0="dt",
+    max_steps: int | None = None,
     progress: bool = False,
     max_retries: int = 6,
     warn_depth: float = 0.5,
+    allow_unstable: bool = False,
+    check_energy: bool = True,
+    chunk_steps: int | None = None,
 ) -> Run:
-    """Run ``duration`` seconds in steps of ``dt`` and check the result.
+    """Run ``duration`` seconds in steps of ``dt`` (default :func:`stable_step`) and check
+    the result: :func:`solve` with the same arguments, run in chunks of `chunk_steps` steps
+    (default about half a second of work) on the same save grid, so that Ctrl-C stops it
+    within about a second (raising :class:`Interrupted` with the last completed state).
 
-    Buffer overflow (pairs, cells, contacts) grows the capacity and redoes the run; a
-    non-finite state raises :class:`SimulationError`; penetrations beyond ``warn_depth`` of a
-    zone depth, or deeper than the zone, are reported with a warning. Arguments are checked
-    before any work starts; with the explicit solver a step above ``2 / k_c`` (unstable for
-    every contact) raises :class:`SimulationError` then too.
+    Checked before any work starts: the arguments, and (explicit solver) a step above the
+    stable step, refused unless `allow_unstable` (an unstable explicit step ejects grains or
+    lets them pass through each other without producing a non-finite number).
+
+    Checked as it runs: buffer overflow grows the capacity and redoes the chunk; a
+    non-finite state, an adaptive solve that cannot go on, or (with `check_energy`, in a
+    damped scene whose boundaries do not move) mechanical energy that grows by more than
+    lifting the bed by 5 % of a mean grain size raise :class:`SimulationError`; Newton
+    failures of Park warn; penetrations beyond `warn_depth` of a zone depth, or deeper than
+    the zone, warn.
+
+    **Returns:** a :class:`Run` (the scene used, capacities maybe grown; the merged
+    :class:`Solution`; the number of buffer retries).
     """
-    _check_run_args(duration, dt, n_saves, max_retries)
-    if solver is None or isinstance(solver, SemiImplicitEuler):
-        _check_step(scene, dt)
-    n_steps = max(1, int(round(duration / dt)))
-    for retry in range(max_retries + 1):
-        sol = solve(
-            scene, state, n_steps, dt, n_saves=n_saves, settle=settle, solver=solver,
-            progress=progress,
-        )  # fmt: skip
-        status = int(sol.status)
-        if status & Status.OVERFLOW:
-            scene, state = _grow(scene, state, sol.final.contacts.flags)
-            continue
-        if status & Status.NONFINITE:
-            raise SimulationError(
-                "the state became non-finite (NaN or inf); the step dt="
-                f"{dt:g} s is probably above the stable step {_proposed_step(scene):g} s"
-            )
-        if status & Status.NEWTON:
-            import warnings
-
-            warnings.warn(
-                "some implicit steps did not converge within the Newton iteration limit and "
-                "were accepted; lower dt or raise max_iters",
-                stacklevel=2,
-            )
-        _report_depth(sol.final.contacts.flags, warn_depth)
-        return Run(scene, sol, retry)
-    raise SimulationError(f"buffers still overflow after {max_retries} retries")
-
-
-def _check_run_args(duration, dt, n_saves, max_retries):
-    for name, val in (("duration", duration), ("dt", dt)):
-        if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
-            raise ValueError(f"{name} must be a finite time > 0 (s); got {val!r}")
-    if dt > duration:
-        raise ValueError(f"dt must be <= duration; got dt={dt!r} > duration={duration!r}")
-    if not (isinstance(n_saves, int) and n_saves >= 0):
-        raise ValueError(f"n_saves must be an integer >= 0; got {n_saves!r}")
+    solver = SemiImplicitEuler() if solver is None else solver
+    if dt is None:
+        dt = float(stable_step(scene))
+    d, h = _check_args(scene, state, duration, dt, n_saves, solver)
+    if d is None or h is None:
+        raise TypeError("simulate needs concrete duration and dt (use solve inside jit)")
     if not (isinstance(max_retries, int) and max_retries >= 0):
         raise ValueError(f"max_retries must be an integer >= 0; got {max_retries!r}")
+    if series and n_saves == 0:
+        raise ValueError("series=True needs n_saves >= 1 (the series are saved at those times)")
+    if isinstance(solver, SemiImplicitEuler) and stepsize_controller is None:
+        _check_step(scene, h, allow_unstable)
+    grain = isinstance(solver, GrainSolver)
+    if stepsize_controller is None and not grain:
+        stepsize_controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
+    adaptive = stepsize_controller is not None and not isinstance(
+        stepsize_controller, diffrax.ConstantStepSize
+    )
+    n_total = max(1, round(d / h))
+    k = _chunk(scene, n_total, chunk_steps)
+    steps = max_steps or (_bucket(4 * k + 16) if adaptive else _bucket(k + 1))
+    n_columns = None
+    if series and getattr(scene, "container", None) is not None:
+        n_columns = _m.bed_columns(scene)
+    dtype = jnp.asarray(state.q).dtype
+    t0 = float(state.t)
+    grid = np.asarray(save_times(jnp.asarray(t0, dtype), jnp.asarray(h, dtype), n_total, n_saves))
+    energy = _Energy(scene, state) if check_energy and _undriven_damped(scene) else None
+    first = h if isinstance(dt0, str) else dt0
+    pieces, retries, done, st = [], 0, 0, state
+    bar = _progress_bar(progress, d)
+    try:
+        while done < n_total:
+            n = min(k, n_total - done)
+            chunk_t1 = t0 + (done + n) * h
+            ts = grid if n_saves else None
+            try:
+                sol = _solve(
+                    scene, st, jnp.asarray(n * h, dtype), jnp.asarray(h, dtype),
+                    None if first is None else jnp.asarray(first, dtype),
+                    None if ts is None else jnp.asarray(ts, dtype), solver=solver,
+                    n_saves=n_saves, series=series, n_columns=n_columns, settle=settle,
+                    controller=stepsize_controller, max_steps=steps, adjoint=None,
+                    progress=False, adaptive=adaptive, t_origin=jnp.asarray(t0, dtype),
+                )  # fmt: skip
+                jax.block_until_ready(sol.final.q)
+            except KeyboardInterrupt:
+                raise Interrupted(_interrupt_message(st), scene, st) from None
+            status = Status.of(sol.status)
+            if Status.OVERFLOW in status:
+                if retries >= max_retries:
+                    raise SimulationError(f"buffers still overflow after {max_retries} retries")
+                scene, st = _grow(scene, st, sol.final.flags)
+                retries += 1
+                continue
+            _raise_on(status, sol, h, scene)
+            pieces.append((float(st.t), chunk_t1, sol))
+            done += n
+            st = sol.final
+            if bar is not None:
+                bar.update(float(st.t) - bar.n - t0)
+            if energy is not None:
+                energy.check(scene, st)
+            if bool(sol.settled):
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    merged = _merge(pieces, grid, n_saves, series)
+    if Status.NEWTON in merged.flags:
+        failed = int(merged.stats.get("newton_failed", 0))
+        warnings.warn(
+            f"{failed} implicit steps did not converge within the Newton iteration limit and "
+            "were accepted; lower dt or raise Park.max_iters",
+            stacklevel=2,
+        )
+    _report_depth(merged.final.flags, warn_depth)
+    return Run(scene, merged, retries)
 
 
-def _proposed_step(scene: Scene) -> float:
-    return float(stable_step(scene.params, scene.shapes, scene.n_grains))
+def _interrupt_message(st: State) -> str:
+    return (
+        f"interrupted at t = {float(st.t):.6g} s (the last completed chunk); the state there "
+        "is in the exception's .state"
+    )
 
 
-def _check_step(scene: Scene, dt: float):
-    """Refuse an explicit step above ``2 / k_c``: every contact is unstable there (its
-    frequency is at least ``k_c``), and an unstable contact ejects grains or lets them pass
-    through each other rather than producing a non-finite state."""
-    limit = 2.0 / float(np.max(scene.params.k_c))
-    if dt > limit:
+def _chunk(scene: Scene, n_total: int, chunk_steps: int | None) -> int:
+    """Steps per chunk: `chunk_steps`, or about 2e5 body-steps (roughly half a second of CPU
+    work); a deterministic function of the scene size, so results do not depend on timing."""
+    if chunk_steps is not None:
+        if not (isinstance(chunk_steps, int) and chunk_steps >= 1):
+            raise ValueError(f"chunk_steps must be an integer >= 1; got {chunk_steps!r}")
+        return min(chunk_steps, n_total)
+    target = max(64, min(8192, 200_000 // max(1, scene.n_bodies)))
+    return min(target, n_total)
+
+
+def _raise_on(status: Status, sol: Solution, dt: float, scene: Scene):
+    if Status.NONFINITE in status:
         raise SimulationError(
-            f"the step dt={dt:g} s is above 2/k_c = {limit:g} s, where every contact is "
-            f"unstable; the stable step is about {_proposed_step(scene):g} s (stable_step)"
+            f"the state became non-finite (NaN or inf) before t = {float(sol.final.t):.6g} s; "
+            f"the step dt = {dt:g} s (stable step {float(stable_step(scene)):g} s)"
+        )
+    if Status.SOLVER in status:
+        raise SimulationError(
+            f"the adaptive solve stopped at t = {float(sol.final.t):.6g} s after "
+            f"{int(sol.steps)} steps (max_steps reached or the step size underflowed); raise "
+            "max_steps, loosen the tolerances or give dtmin"
+        )
+    if Status.STEPS in status:
+        raise SimulationError(
+            f"the solve reached max_steps at t = {float(sol.final.t):.6g} s; raise max_steps"
+        )
+
+
+def _merge(pieces, grid, n_saves: int, series: bool) -> Solution:
+    """One :class:`Solution` from the chunks: each save time comes from the chunk whose
+    interval ``(t_start, t_end]`` holds it; saves past an early stop have ``t = inf``."""
+    last = pieces[-1][2]
+    pick = []
+    for i in range(n_saves):
+        t = grid[i]
+        for t_a, t_b, sol in pieces:
+            if t_a < t <= t_b * (1 + 1e-15) and np.isfinite(np.asarray(sol.ts[i])):
+                pick.append((sol, i))
+                break
+        else:
+            pick.append(None)
+
+    def gather(get):
+        rows = []
+        template = get(last)
+        for p in pick:
+            if p is None:
+                rows.append(jax.tree_util.tree_map(lambda a: jnp.full_like(a[0], jnp.inf), template))
+            else:
+                rows.append(jax.tree_util.tree_map(lambda a, i=p[1]: a[i], get(p[0])))
+        if not rows:
+            return jax.tree_util.tree_map(lambda a: a[:0], template)
+        return jax.tree_util.tree_map(lambda *r: jnp.stack(r), *rows)
+
+    ts = gather(lambda s: s.ts)
+    stats = {k: sum(int(p[2].stats[k]) for p in pieces) for k in last.stats}
+    if "newton_iters" in stats:  # Park counters are cumulative in its state
+        stats["newton_iters"] = int(last.stats["newton_iters"])
+        stats["newton_failed"] = int(last.stats["newton_failed"])
+    status = 0
+    for _, _, s in pieces:
+        status |= int(s.status)
+    return Solution(
+        ts=ts, q=gather(lambda s: s.q), v=gather(lambda s: s.v),
+        series=gather(lambda s: s.series) if series else {}, final=last.final,
+        status=jnp.asarray(status, jnp.int32), settled=last.settled,
+        steps=jnp.asarray(sum(int(p[2].steps) for p in pieces)), stats=stats,
+    )  # fmt: skip
+
+
+def _progress_bar(progress: bool, duration: float):
+    if not progress:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=duration, unit="s", unit_scale=True, desc="model time")
+
+
+def _undriven_damped(scene: Scene) -> bool:
+    return bool(scene.config.damping) and not bool(scene.config.moving_boundaries)
+
+
+class _Energy:
+    """The mechanical energy check of :func:`simulate` (kinetic + gravitational + elastic
+    must not grow in a damped scene without moving boundaries)."""
+
+    def __init__(self, scene: Scene, state: State):
+        self.start = float(_mechanical_energy(scene, state))
+        d = float(_m.mean_grain_size(scene))
+        weight = float(jnp.sum(scene.shapes.mass[: scene.n_grains]) * scene.params.g)
+        self.slack = 0.05 * d * max(weight, 1e-300) + 1e-12
+        self.slack += 0.05 * abs(float(_m.kinetic_energy(scene, state)))
+
+    def check(self, scene: Scene, state: State):
+        e = float(_mechanical_energy(scene, state))
+        if e > self.start + self.slack:
+            raise SimulationError(
+                f"the mechanical energy of this damped, undriven scene grew from "
+                f"{self.start:.6g} to {e:.6g} J/m by t = {float(state.t):.6g} s: the run has "
+                "left its stable regime (lower dt, or use Park)"
+            )
+
+
+@eqx.filter_jit
+def _mechanical_energy(scene: Scene, state: State):
+    return (
+        _m.kinetic_energy(scene, state)
+        + _m.potential_energy(scene, state)
+        + _m.elastic_energy(scene, state)
+    )
+
+
+def _check_step(scene: Scene, dt: float, allow_unstable: bool):
+    """Refuse an explicit step above :func:`stable_step` (unless `allow_unstable`)."""
+    limit = float(stable_step(scene, safety=1.0))
+    if dt > limit * (1 + 1e-9) and not allow_unstable:
+        raise SimulationError(
+            f"the step dt = {dt:g} s is above the stable explicit step {limit:g} s of this "
+            "scene (stable_step(scene, safety=1)); above it the explicit scheme ejects grains "
+            "without an error. Lower dt, use solver=Park(), or pass allow_unstable=True"
         )
 
 
@@ -311,13 +738,16 @@ def _grow(scene: Scene, state: State, flags: Flags) -> tuple[Scene, State]:
         candidates_needed=int(np.max(flags.candidates_needed)),
     )
     bigger = scene.with_capacity(cap)
-    contacts = eqx.filter_jit(resize_contacts)(bigger, state.contacts)
+    resized = eqx.filter_jit(resize_contacts)(bigger, state.contact_state)
+    contacts = state.contacts
+    if contacts is state.contact_state:
+        contacts = resized
+    else:  # a solver state holding the contact state (Park)
+        contacts = eqx.tree_at(lambda c: c.contacts, contacts, resized)
     return bigger, dataclasses.replace(state, contacts=contacts)
 
 
 def _report_depth(flags: Flags, warn_depth: float):
-    import warnings
-
     ratio, deep = float(np.max(flags.max_ratio)), int(np.max(flags.deep))
     if deep > 0:
         warnings.warn(
@@ -332,47 +762,58 @@ def _report_depth(flags: Flags, warn_depth: float):
         )
 
 
+# --------------------------------------------------------------------------------------------
+# The stable step
+
+
 def stable_step(
-    params: Params, shapes=None, n_grains: int | None = None, packing: float | None = None,
+    scene_or_params, shapes=None, n_grains: int | None = None, packing: float | None = None,
     safety: float = 0.9,
 ) -> Float[Array, ""]:
-    r"""A stable explicit step (s) from ``k_c``, ``beta``, ``kappa_t`` and the grains' mass
-    properties (numerics.md §2.4):
+    r"""A stable explicit step (s) for a scene: ``stable_step(scene)`` (or, older form,
+    ``stable_step(params, shapes, n_grains)``).
 
-    .. math::  h = s\,\frac{2(\sqrt{1+\beta^2}-\beta)}{\omega_{max}},\quad
+    .. math::  h = s\,\frac{2(\sqrt{1+\zeta^2}-\zeta)}{\omega_{max}},\quad
                \omega_{max} = p\,k_c\sqrt{1+\kappa_t}
 
-    A single contact between two grains at arm ``R`` from their centroids has
-    ``omega^2 = k_c^2 m^*/m_eff <= k_c^2 (1 + m R^2 / J)``; several contacts sharing a grain
-    raise it further (Gershgorin). With `shapes` (and `n_grains`) given,
-    ``p = sqrt(2 max(1 + m R^2/J))``; without, ``p = packing`` (default 3, dense packings
-    of compact grains). ``s`` is a safety factor. The regularised friction law needs in
-    addition ``h < 2 m v_eps / (f lambda)``.
+    The semi-implicit Euler step of one damped oscillator of frequency ``omega`` and damping
+    ratio ``zeta`` is stable for ``h omega <= 2(sqrt(1 + zeta^2) - zeta)``. One contact
+    between two grains at arm ``R`` from their centroids has ``omega^2 <= k_c^2 (1 + m R^2 /
+    J)``; several contacts sharing a grain raise it further (a Gershgorin bound gives the
+    factor 2): ``p = sqrt(2 max(1 + m R^2/J))`` from the grains' mass properties (``p =
+    packing`` when given). The stick spring adds ``kappa_t`` to the stiffness. The
+    scene's configuration is respected: without damping ``zeta = 0``; with friction
+    ``"none"`` or ``"regularized"`` there is no stick spring. ``s`` is a safety factor.
+
+    This is a *stability* limit, not an accuracy target: at this step the clipped
+    restitution of a damped impact is well below its closed form (tests measure it).
     """
+    if isinstance(scene_or_params, Scene):
+        scene = scene_or_params
+        params, shapes, n_grains = scene.params, scene.shapes, scene.n_grains
+        damping = scene.config.damping
+        stick = scene.config.friction == "stick_slip"
+    else:
+        params, damping, stick = scene_or_params, True, True
     if packing is None and shapes is not None:
         g = shapes.n_bodies if n_grains is None else n_grains
         m, j, r = shapes.mass[:g], shapes.inertia[:g], shapes.radius[:g]
         packing = jnp.sqrt(2.0 * jnp.max(1.0 + m * r**2 / j))
     elif packing is None:
         packing = 3.0
-    beta = params.beta
-    omega = packing * params.k_c * jnp.sqrt(1.0 + params.kappa_t)
+    beta = params.beta if damping else jnp.zeros_like(params.beta)
+    kappa = params.kappa_t if stick else jnp.zeros_like(params.kappa_t)
+    omega = packing * params.k_c * jnp.sqrt(1.0 + kappa)
     return safety * 2.0 * (jnp.sqrt(1.0 + beta**2) - beta) / omega
 
 
-@eqx.filter_jit
-def contacts_of(scene: Scene, state: State) -> ContactForces:
-    """The contact forces acting in ``state`` (compact list; the history is not advanced):
-    body indices, points, normals, depths, normal and tangential forces, force vectors."""
-    q_all, v_all = all_bodies(scene, state.t, state.q, state.v)
-    cf, _ = update_contacts(scene, q_all, v_all, state.contacts, jnp.zeros((), state.q.dtype))
-    return cf
+# Legacy helpers kept at their old names for callers of the contact metrics.
+def contacts_of(scene: Scene, state: State):
+    """The contact forces acting in ``state`` (see :func:`jaxballast.metrics.contacts`)."""
+    return _m.contacts(scene, state)
 
 
-@eqx.filter_jit
 def boundary_reactions(scene: Scene, state: State) -> Float[Array, "B 3"]:
-    """Loads ``(Fx, Fy, Mz)`` the grains exert on each boundary body in ``state`` (N per m)."""
-    _, _, _, reactions = loads(
-        scene, state.t, state.q, state.v, state.contacts, jnp.zeros((), state.q.dtype)
-    )
-    return reactions
+    """Loads the grains exert on each boundary body (see
+    :func:`jaxballast.metrics.boundary_reactions`)."""
+    return _m.boundary_reactions(scene, state)

@@ -8,27 +8,47 @@ over columns one mean grain size wide of :func:`~jaxballast._metrics.surface_hei
 layer keeps the loose, uneven surface out of the bed's porosity. A bed lower than one grain
 size has no region (porosity ``null``).
 
-This is a thin edge (STYLE.md habit 14): it calls the library and never the reverse.
+Checks and safety. Every argument is checked before anything is simulated, and a bad one
+ends the command with exit code 2 and a one-line message that names the option: a number
+out of its range; an ``--out`` that is a file, already holds a result (without
+``--overwrite``) or lies in a folder that cannot be written; a ``--t-max`` shorter than one
+time step, or one that would need more than :data:`MAX_STEPS` steps at the step that
+``--k-c`` sets; a parameter the library refuses. The four outputs are written into a fresh
+temporary folder next to ``--out`` and moved into place only once all four are complete, so a
+result folder holds a whole result or is left as it was: a failure or Ctrl-C while writing
+leaves no partial output and no temporary file. Ctrl-C ends the command with exit code 130.
+
+This is a thin edge: it calls the library and never the reverse.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
+import os
+import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["main", "build_parser", "OUTPUTS"]
+__all__ = ["main", "build_parser", "OUTPUTS", "MAX_STEPS"]
 
 OUTPUTS = ("fill.png", "series.png", "metrics.json", "state.npz")
+
+MAX_STEPS = 200_000_000
+"""The most time steps (``--t-max`` over the step) that ``jaxballast fill`` agrees to run:
+about a day of wall time for a small scene; more is surely a mistaken ``--t-max`` or
+``--k-c``."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -100,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxballast", description="Simulate railway ballast as rigid polygonal grains."
     )
+    parser.add_argument("--version", action="version", version=f"jaxballast {_package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     fill = sub.add_parser(
         "fill", help="drop grains into a box until they settle",
@@ -111,42 +132,176 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _package_version() -> str:
+    """The installed distribution's version (``0+unknown`` when it is not installed)."""
+    try:
+        return version("jaxballast")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line ``jaxballast ARGS``. **Returns:** the exit code (0 fine, 2 bad
-    arguments or an existing result; argparse exits with 2 itself on bad arguments)."""
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    """Run the command line ``jaxballast ARGS``. **Returns:** the exit code (0 fine, 1 the
+    result could not be written, 2 bad arguments or an existing result, 130 interrupted by
+    Ctrl-C; argparse exits with 2 itself on bad arguments)."""
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("jaxballast: interrupted; nothing was written", file=sys.stderr)
+        return 130
 
 
 # --------------------------------------------------------------------------------------------
 # The fill command
 
 
+def _refuse(message: str) -> int:
+    """Print ``jaxballast fill: message`` (one line) to stderr. **Returns:** exit code 2."""
+    print(f"jaxballast fill: {' '.join(message.splitlines())}", file=sys.stderr)
+    return 2
+
+
 def run_fill(args: argparse.Namespace) -> int:
-    """``jaxballast fill``: check the outputs, simulate, report, write. **Returns:** exit code."""
-    paths = {name: args.out / name for name in OUTPUTS}
-    existing = [str(p) for p in paths.values() if p.exists()]
-    if existing and not args.overwrite:
-        print(
-            f"jaxballast fill: {args.out} already holds a result ({', '.join(existing)}); "
-            "pass --overwrite to replace it (nothing was written)",
-            file=sys.stderr,
-        )
-        return 2
+    """``jaxballast fill``: check the output folder and the arguments, build the scene, check
+    the run's length, simulate, report, write. **Returns:** exit code."""
+    problem = _check_out(args.out, args.overwrite)
+    if problem:
+        return _refuse(problem)
     with jax.enable_x64(args.float64):
-        result = _simulate_fill(args)
+        try:
+            scene, state, box = _build_fill(args)
+            dt = _time_step(scene)
+        except ValueError as err:  # a parameter the library refuses
+            return _refuse(f"{err} (nothing was written)")
+        problem = _check_duration(args, dt)
+        if problem:
+            return _refuse(problem)
+        result = _simulate_fill(args, scene, state, box)
         _print_metrics(result["metrics"])
-        _write_outputs(paths, result, args.overwrite)
-    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+        try:
+            _write_outputs(args.out, result, args.overwrite)
+        except OSError as err:
+            print(
+                f"jaxballast fill: could not write the result to {args.out}: {err} "
+                "(nothing was written)",
+                file=sys.stderr,
+            )
+            return 1
+    print(f"wrote {', '.join(str(args.out / name) for name in OUTPUTS)}")
     return 0
 
 
-def _simulate_fill(args) -> dict:
+# --------------------------------------------------------------------------------------------
+# Checks before the run
+
+
+def _check_out(out: Path, overwrite: bool) -> str | None:
+    """Why the results cannot go to `out` (None if they can): it is not a folder, already
+    holds an output (without `overwrite`), or it or the folder the results are first written
+    to cannot be written."""
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            return f"--out {out} exists and is not a folder; name a folder for the results"
+        existing = [str(out / name) for name in OUTPUTS if _present(out / name)]
+        if existing and not overwrite:
+            return (
+                f"{out} already holds a result ({', '.join(existing)}); pass --overwrite to "
+                "replace it (nothing was written)"
+            )
+        folders = [out, _real(out).parent]  # outputs move into out, via a folder beside it
+    else:
+        ancestor = _nearest_existing(out)
+        if not ancestor.is_dir():
+            return f"--out {out} cannot be made: {ancestor} is not a folder"
+        folders = [ancestor]
+    for folder in folders:
+        why = _unwritable(folder)
+        if why:
+            return f"--out {out} cannot be written: {why} (nothing was written)"
+    return None
+
+
+def _present(path: Path) -> bool:
+    return path.exists() or path.is_symlink()
+
+
+def _real(path: Path) -> Path:
+    """`path` made absolute with symbolic links resolved (so its parent is the real one)."""
+    return Path(os.path.realpath(path))
+
+
+def _nearest_existing(path: Path) -> Path:
+    """`path` or its nearest ancestor that exists."""
+    path = Path(os.path.abspath(path))
+    while not _present(path) and path != path.parent:
+        path = path.parent
+    return path
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why files cannot be created in `folder` (None if they can), by asking the system and
+    by creating and removing a probe file."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"the folder {folder} is not writable"
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".jaxballast-probe-")
+    except OSError as err:
+        return f"cannot create a file in {folder} ({err.strerror or err})"
+    os.close(fd)
+    os.unlink(probe)
+    return None
+
+
+def _build_fill(args):
+    """The fill scene of the arguments: ``(scene, state, box)``; ``ValueError`` for a
+    parameter the library refuses."""
     from . import Params
-    from .scenes import FillSpec, fill, fill_scene
+    from .scenes import FillSpec, fill_scene
 
     params = Params(k_c=args.k_c, beta=args.beta, friction=args.friction)
-    scene, state, box = fill_scene(FillSpec(n_grains=args.n, seed=args.seed), params)
+    return fill_scene(FillSpec(n_grains=args.n, seed=args.seed), params)
+
+
+def _time_step(scene) -> float:
+    """The time step (s) the run will use: the one :func:`~jaxballast.scenes.fill` picks."""
+    from . import stable_step
+
+    return float(stable_step(scene.params, scene.shapes, scene.n_grains))
+
+
+def _at_least(x: float) -> str:
+    """`x` with 3 significant digits, rounded up (a printed minimum that is really enough)."""
+    text, unit = f"{x:.3g}", 10.0 ** (math.floor(math.log10(x)) - 2)
+    while float(text) < x:
+        text = f"{float(text) + unit:.3g}"
+    return text
+
+
+def _check_duration(args, dt: float) -> str | None:
+    """Why ``--t-max`` does not fit the step `dt` (None if it does): shorter than one step,
+    or more than :data:`MAX_STEPS` steps."""
+    if args.t_max < dt:
+        return (
+            f"--t-max {args.t_max:g} s is shorter than one time step; it must be at least "
+            f"{_at_least(dt)} s (one step at --k-c {args.k_c:g} rad/s)"
+        )
+    steps = args.t_max / dt
+    if steps > MAX_STEPS:
+        return (
+            f"--t-max {args.t_max:g} s at --k-c {args.k_c:g} rad/s needs {steps:.3g} time steps "
+            f"of {dt:.3g} s, more than the {MAX_STEPS:.3g} allowed; lower --t-max or --k-c"
+        )
+    return None
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+
+
+def _simulate_fill(args, scene, state, box) -> dict:
+    from .scenes import fill
+
     start = time.perf_counter()
     run = fill(scene, state, t_max=args.t_max, n_saves=50, progress=args.progress)
     jax.block_until_ready(run.final.q)
@@ -350,17 +505,86 @@ def _write_png(path: Path, fig, overwrite: bool):
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=150), overwrite)
 
 
-def _write_outputs(paths: dict[str, Path], result: dict, overwrite: bool):
-    """Write the four outputs, each atomically (see :func:`jaxballast._io.atomic_write`)."""
+def _write_outputs(out: Path, result: dict, overwrite: bool):
+    """Write the four outputs to the folder `out` as a whole or not at all: they are written
+    into a fresh temporary folder next to `out` and moved into place (:func:`_commit`) only
+    once all four are complete. On any failure, Ctrl-C included, the temporary folder and
+    any folders made for `out` are removed and what `out` held is left as it was."""
+    from ._io import _umask
+
+    target = _real(out)
+    made = _make_parents(target.parent)
+    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.tmp-"))
+    done = False
+    try:
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give a normal folder's mode
+        _write_all(tmp, result)
+        _commit(tmp, target, overwrite)
+        done = True
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not done:
+            for folder in reversed(made):
+                with contextlib.suppress(OSError):  # best effort
+                    folder.rmdir()
+
+
+def _write_all(folder: Path, result: dict):
+    """Write the four outputs into the (fresh, empty) `folder`."""
     from ._io import atomic_write, save
 
+    paths = {name: folder / name for name in OUTPUTS}
     run = result["run"]
-    _write_png(paths["fill.png"], _fill_figure(result).figure, overwrite)
-    _write_png(paths["series.png"], _series_figure(result["series"]), overwrite)
+    _write_png(paths["fill.png"], _fill_figure(result).figure, False)
+    _write_png(paths["series.png"], _series_figure(result["series"]), False)
     doc = {"metrics": result["metrics"], "config": result["config"]}
     text = json.dumps(_json_safe(doc), indent=2).encode()
-    atomic_write(paths["metrics.json"], lambda f: f.write(text), overwrite)
-    save(paths["state.npz"], run.scene, run.final, series=result["series"], overwrite=overwrite)
+    atomic_write(paths["metrics.json"], lambda f: f.write(text), False)
+    save(paths["state.npz"], run.scene, run.final, series=result["series"], overwrite=False)
+
+
+def _make_parents(folder: Path) -> list[Path]:
+    """Make `folder` and its missing ancestors. **Returns:** the folders made, outermost
+    first."""
+    missing = []
+    while not _present(folder) and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    made = []
+    for path in reversed(missing):
+        path.mkdir(exist_ok=True)
+        made.append(path)
+    return made
+
+
+def _commit(tmp: Path, target: Path, overwrite: bool):
+    """Move the complete outputs in `tmp` to `target`. A missing `target` is `tmp` renamed;
+    into an existing folder (its other files are kept) the old outputs are first moved aside
+    into `tmp`, then the new ones in; if a move fails, the moves done are undone."""
+    if not _present(target):
+        os.rename(tmp, target)
+        return
+    old = [name for name in OUTPUTS if _present(target / name)]
+    if old and not overwrite:  # appeared while the run went on
+        raise FileExistsError(f"{target} now holds {', '.join(old)}; pass --overwrite")
+    aside = tmp / ".old"
+    aside.mkdir()
+    moved, placed = [], []
+    try:
+        for name in old:
+            os.replace(target / name, aside / name)
+            moved.append(name)
+        for name in OUTPUTS:
+            os.replace(tmp / name, target / name)
+            placed.append(name)
+    except BaseException:
+        for name in reversed(placed):
+            with contextlib.suppress(OSError):  # best effort
+                os.replace(target / name, tmp / name)
+        for name in reversed(moved):
+            with contextlib.suppress(OSError):  # best effort
+                os.replace(aside / name, target / name)
+        raise
 
 
 def _series_figure(series: dict):

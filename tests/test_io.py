@@ -181,3 +181,154 @@ def test_series_errors(tmp_path):
     with pytest.raises(ValueError, match="not a jaxballast series file"):
         _io.load_series(tmp_path / "bad.json")
     assert not (tmp_path / "s.json").exists()
+
+
+def _entries(path):
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def _rewrite(src, dst, entries, header=None):
+    """Write `entries` (with `header` as the JSON header, if given) to `dst` like save does."""
+    entries = dict(entries)
+    if header is not None:
+        entries["__header__"] = np.asarray(json.dumps(header))
+    np.savez(dst, **entries)
+    return dst
+
+
+def _key_of(entries, name):
+    """The archive entry (``a0007``) holding the array called `name` (e.g. ``state.q``)."""
+    records = json.loads(str(entries["__header__"]))["arrays"]
+    (i,) = [i for i, r in enumerate(records) if r["name"] == name]
+    return f"a{i:04d}"
+
+
+def test_header_records_every_array(tmp_path, moved):
+    scene, state, _ = moved
+    path = _io.save(tmp_path / "s.npz", scene, state)
+    entries = _entries(path)
+    records = json.loads(str(entries["__header__"]))["arrays"]
+    assert len(records) == len(_leaves((scene, state)))
+    by_name = {r["name"]: r for r in records}
+    assert by_name["state.q"] == {"name": "state.q", "shape": [4, 3], "dtype": "float64"}
+    assert by_name["state.t"]["shape"] == []
+    assert by_name["scene.shapes.rho"]["shape"] == list(scene.shapes.rho.shape)
+    for i, r in enumerate(records):
+        assert list(entries[f"a{i:04d}"].shape) == r["shape"]
+
+
+@pytest.mark.parametrize("keep", [0.2, 0.5, 0.97])
+def test_truncated_file_is_corrupt(tmp_path, moved, keep):
+    scene, state, _ = moved
+    path = _io.save(tmp_path / "s.npz", scene, state, series=_series())
+    data = path.read_bytes()
+    path.write_bytes(data[: int(keep * len(data))])
+    with pytest.raises(ValueError, match=r"s\.npz is corrupt") as exc:
+        _io.load(path)
+    assert exc.value.__class__ is ValueError
+    with pytest.raises(ValueError, match=r"s\.npz is corrupt"):
+        _io.load_series(path)
+
+
+def test_damaged_array_is_corrupt(tmp_path, moved):
+    import zipfile
+
+    scene, state, _ = moved
+    path = _io.save(tmp_path / "s.npz", scene, state)
+    key = _key_of(_entries(path), "scene.shapes.rho")
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(f"{key}.npy")
+    data = bytearray(path.read_bytes())
+    # the member's data starts after its 30-byte local header, name and extra field; skip the
+    # .npy header too and flip bytes of the array itself (the zip CRC no longer matches)
+    start = info.header_offset + 30 + len(info.filename) + 200
+    data[start : start + 8] = bytes(b ^ 0xFF for b in data[start : start + 8])
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"s\.npz is corrupt: an array cannot be read"):
+        _io.load(path)
+
+
+def test_wrong_shape_disagreeing_with_header(tmp_path, moved):
+    scene, state, _ = moved
+    entries = _entries(_io.save(tmp_path / "s.npz", scene, state))
+    entries[_key_of(entries, "state.q")] = np.zeros((3, 2))
+    bad = _rewrite(None, tmp_path / "bad.npz", entries)
+    with pytest.raises(ValueError) as exc:
+        _io.load(bad)
+    msg = str(exc.value)
+    assert str(bad) in msg and "corrupt" in msg
+    assert "state.q has shape (3, 2), expected (4, 3)" in msg
+
+
+def test_wrong_dtype_disagreeing_with_header(tmp_path, moved):
+    scene, state, _ = moved
+    entries = _entries(_io.save(tmp_path / "s.npz", scene, state))
+    key = _key_of(entries, "state.v")
+    entries[key] = entries[key].astype(np.float32)
+    bad = _rewrite(None, tmp_path / "bad.npz", entries)
+    with pytest.raises(ValueError, match=r"bad\.npz is corrupt: state\.v has dtype float32"):
+        _io.load(bad)
+
+
+def _with_record(entries, name, array):
+    """`entries` with the array `name` replaced and the header edited to agree with it."""
+    entries = dict(entries)
+    key = _key_of(entries, name)
+    entries[key] = array
+    header = json.loads(str(entries["__header__"]))
+    (rec,) = [r for r in header["arrays"] if r["name"] == name]
+    rec["shape"], rec["dtype"] = list(array.shape), str(array.dtype)
+    return entries, header
+
+
+@pytest.mark.parametrize(
+    "name, make, found, expected",
+    [
+        ("state.q", lambda a: np.zeros((3, 2)), "(3, 2)", "(4, 3)"),
+        ("state.v", lambda a: np.zeros((5, 3)), "(5, 3)", "(4, 3)"),
+        ("state.t", lambda a: np.zeros(2), "(2,)", "()"),
+        ("scene.shapes.radius", lambda a: a[:-1], "({nb1},)", "({nb},)"),
+        ("scene.shapes.length", lambda a: a[:, :-1], "({nb}, {v1})", "({nb}, {v})"),
+        ("scene.motion.pose0", lambda a: a[:-1], "({b1}, 3)", "({b}, 3)"),
+        ("scene.params.k_c", lambda a: np.full(3, a), "(3,)", "()"),
+    ],
+)
+def test_wrong_shape_agreeing_with_header(tmp_path, moved, name, make, found, expected):
+    """Even a header edited to agree with a mis-shaped array does not get it loaded."""
+    scene, state, _ = moved
+    entries = _entries(_io.save(tmp_path / "s.npz", scene, state))
+    array = make(entries[_key_of(entries, name)])
+    bad = _rewrite(None, tmp_path / "bad.npz", *_with_record(entries, name, array))
+    nb, v, b = scene.n_bodies, scene.shapes.max_vertices, scene.n_boundaries
+    sizes = dict(nb=nb, nb1=nb - 1, v=v, v1=v - 1, b=b, b1=b - 1)
+    with pytest.raises(ValueError) as exc:
+        _io.load(bad)
+    msg = str(exc.value)
+    assert str(bad) in msg and "corrupt" in msg
+    assert f"{name} has shape {found.format(**sizes)}, expected {expected.format(**sizes)}" in msg
+
+
+def test_header_and_archive_disagree_on_count(tmp_path, moved):
+    scene, state, _ = moved
+    entries = _entries(_io.save(tmp_path / "s.npz", scene, state))
+    last = max(k for k in entries if k.startswith("a"))
+    del entries[last]
+    bad = _rewrite(None, tmp_path / "bad.npz", entries)
+    n = len(_leaves((scene, state)))
+    with pytest.raises(ValueError, match=rf"bad\.npz is corrupt: the header lists {n} arrays"):
+        _io.load(bad)
+
+
+def test_garbled_header_is_corrupt(tmp_path, moved):
+    scene, state, _ = moved
+    entries = _entries(_io.save(tmp_path / "s.npz", scene, state))
+    header = json.loads(str(entries["__header__"]))
+    del header["tree"]["sequence"][1]["fields"]["q"]
+    bad = _rewrite(None, tmp_path / "bad.npz", entries, header)
+    with pytest.raises(ValueError, match=r"bad\.npz is corrupt"):
+        _io.load(bad)
+    entries["__header__"] = np.asarray('{"format": "jaxballast-state", "version": 1, ')
+    bad = _rewrite(None, tmp_path / "bad2.npz", entries)
+    with pytest.raises(ValueError, match=r"bad2\.npz is corrupt: its header cannot be read"):
+        _io.load(bad)

@@ -2,8 +2,10 @@ r"""The explicit scheme: semi-implicit (symplectic) Euler with a fixed step.
 
 .. math::  v_{n+1} = v_n + h\,M^{-1}F(q_n, v_n, t_n),\qquad q_{n+1} = q_n + h\,v_{n+1}
 
-The dashpot and the stick law see ``v_n``. Stable for ``h omega <= 2(sqrt(1+zeta^2) - zeta)``
-(numerics.md §1.4); :func:`jaxballast.stable_step` proposes a step.
+The dashpot and the stick law see ``v_n``. One contact of frequency ``omega`` and damping
+ratio ``zeta`` is stable for ``h omega <= 2(sqrt(1+zeta^2) - zeta)`` (the amplification
+factor of the damped oscillator under this scheme stays within the unit circle);
+:func:`jaxballast.stable_step` proposes a step from that bound.
 """
 
 from __future__ import annotations
@@ -11,20 +13,20 @@ from __future__ import annotations
 from typing import ClassVar
 
 import diffrax
-import jax.numpy as jnp
 
-from .._contacts import ContactState, init_contacts, overflowed
-from .._dynamics import Kin, Status, accelerations, loads
+from .._contacts import ContactState, commit, init_contacts
+from .._dynamics import accelerations, fresh_loads, observe
+from .._state import Kin
+from ._base import GrainSolver, step_status
 
 __all__ = ["SemiImplicitEuler"]
 
 
-class SemiImplicitEuler(diffrax.AbstractSolver):
+class SemiImplicitEuler(GrainSolver):
     """Semi-implicit Euler for the grain equations, as a diffrax solver.
 
-    ``args`` of the solve is the :class:`Scene`; ``y`` a :class:`Kin`; the solver state is the
-    :class:`ContactState` (neighbour list, friction history, flags). Use with
-    ``diffrax.ConstantStepSize``.
+    The solver state is the :class:`~jaxballast.ContactState` (neighbour list, friction
+    history, flags). Run it through :func:`jaxballast.solve` (fixed step).
     """
 
     term_structure: ClassVar = diffrax.AbstractTerm
@@ -36,24 +38,21 @@ class SemiImplicitEuler(diffrax.AbstractSolver):
     def init(self, terms, t0, t1, y0: Kin, args) -> ContactState:
         return init_contacts(args, y0.q)
 
+    def start(self, scene, state, dt) -> ContactState:
+        if not isinstance(state.contacts, ContactState):
+            return state.contact_state  # e.g. a Park state: keep its contacts and history
+        return state.contacts
+
     def step(self, terms, t0, t1, y0: Kin, args, solver_state: ContactState, made_jump):
         scene = args
         h = t1 - t0
-        load, _, cs, _ = loads(scene, t0, y0.q, y0.v, solver_state, h)
+        load, cf, reactions, found, cs = fresh_loads(scene, t0, y0.q, y0.v, solver_state, h)
+        cs = commit(cs, found, cf)
         v1 = y0.v + h * accelerations(scene, load)
         q1 = y0.q + h * v1
-        y1 = Kin(q1, v1, status_code(scene, cs, q1, v1, y0.status))
-        dense_info = dict(y0=y0, y1=y1)
-        return y1, None, dense_info, cs, diffrax.RESULTS.successful
+        obs = None if y0.obs is None else observe(scene, cf, reactions)
+        y1 = Kin(q1, v1, step_status(scene, cs, q1, v1, y0.status), obs)
+        return y1, None, dict(y0=y0, y1=y1), cs, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0: Kin, args):
         return terms.vf(t0, y0, args)
-
-
-def status_code(scene, cs: ContactState, q1, v1, previous):
-    """Float status bits: buffer overflow, non-finite state (kept once raised)."""
-    finite = jnp.all(jnp.isfinite(q1)) & jnp.all(jnp.isfinite(v1))
-    code = jnp.where(overflowed(scene, cs.flags), Status.OVERFLOW, 0) | jnp.where(
-        finite, 0, Status.NONFINITE
-    )
-    return (previous.astype(jnp.int32) | code).astype(previous.dtype)

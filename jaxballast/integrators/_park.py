@@ -71,26 +71,24 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .._contacts import ContactState, _maybe_rebuild, all_pairs, init_contacts, update_contacts
-from .._dynamics import Kin, Status, accelerations, all_bodies, loads
-from .._forces import ContactForces, _depth, body_loads, contact_forces
+from .._contacts import ContactState, commit, detect, init_contacts
+from .._dynamics import accelerations, all_bodies, fresh_loads, loads, mass_matrix, observe
+from .._forces import ContactForces, ContactList, body_loads, contact_forces, depth
 from .._scene import Scene
-from ._explicit import status_code
+from .._state import Kin, Status
+from ._base import GrainSolver, step_status
 
 __all__ = [
     "NEWTON",
     "Park",
     "ParkState",
-    "FrozenContacts",
-    "freeze_contacts",
-    "frozen_forces",
     "park_residual",
     "park_state",
     "park_solve",
     "resample_history",
 ]
 
-NEWTON = Status.NEWTON
+NEWTON = int(Status.NEWTON)
 """Status bit: a Newton iteration of a step did not converge (the step was accepted: constant
 step only; an adaptive controller rejects such steps)."""
 
@@ -137,102 +135,20 @@ class ParkState(eqx.Module):
         return self.contacts.flags
 
 
-class FrozenContacts(eqx.Module):
-    """A compact contact list fixed for one step (capacity ``C``).
-
-    `body_a` vertex owner, `body_b` edge owner, `vertex`, `edge` ``(C,)`` indices; `listed`
-    ``(C,)`` whether the entry holds a contact found at the predictor; `slot` ``(C,)`` its flat
-    slot in the :class:`ContactState` (``n_slots`` for empty entries); `xi` ``(C,)`` the stick
-    displacement ``xi_n`` (m) carried into the step; `depth_mask` (static) whether a listed
-    contact acts only while ``Delta > 0``.
-    """
-
-    body_a: Int[Array, " C"]
-    body_b: Int[Array, " C"]
-    vertex: Int[Array, " C"]
-    edge: Int[Array, " C"]
-    listed: Bool[Array, " C"]
-    slot: Int[Array, " C"]
-    xi: Float[Array, " C"]
-    depth_mask: bool = eqx.field(static=True, default=False)
+# --- the contact list of a step -------------------------------------------------------------
 
 
-# --- the frozen contact list ---------------------------------------------------------------
-
-
-def freeze_contacts(
-    scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState, depth_mask: bool = False
-) -> tuple[FrozenContacts, ContactState]:
-    """Detect the contacts at body poses ``q_all`` (rebuilding the neighbour list when due)
-    and return the compact list with its friction history ``xi_n``, without evaluating forces.
-
-    The detection is that of :func:`update_contacts` (its forces are unused and compiled
-    away): a slot is listed when it is given an edge. The returned state has the updated pair
-    list and flags and the old slot history (written by :func:`_store_history`)."""
-    cs = _maybe_rebuild(scene, q_all[: scene.n_grains], cs)
-    zero = jnp.zeros((), q_all.dtype)
-    _, found = update_contacts(scene, q_all, jnp.zeros_like(q_all), cs, zero)
-    n_slots = found.edge.shape[0]
-    (slot,) = jnp.nonzero(found.edge >= 0, size=scene.capacity.contacts, fill_value=n_slots)
-    listed = slot < n_slots
-    s = jnp.minimum(slot, n_slots - 1)
-    nv = scene.shapes.max_vertices
-    pair, direction, vertex = s // (2 * nv), (s // nv) % 2, s % nv
-    idx, _ = all_pairs(scene, q_all, cs)
-    edge = jnp.where(listed, found.edge[s], 0)
-    xi = jnp.where(listed & (cs.edge[s] == edge), cs.xi[s], 0.0)
-    body_a, body_b = idx[pair, direction], idx[pair, 1 - direction]
-    frozen = FrozenContacts(body_a, body_b, vertex, edge, listed, slot, xi, depth_mask)
-    return frozen, ContactState(cs.pairs, cs.q_ref, cs.xi, cs.edge, found.flags)
-
-
-def _store_history(cs: ContactState, fc: FrozenContacts, cf: ContactForces) -> ContactState:
-    """Write the new stick displacements and edges back to their slots (others are reset)."""
-    xi = jnp.zeros_like(cs.xi).at[fc.slot].set(cf.xi, mode="drop")
-    edge = jnp.full_like(cs.edge, -1).at[fc.slot].set(jnp.where(cf.mask, fc.edge, -1), mode="drop")
-    return ContactState(cs.pairs, cs.q_ref, xi, edge, cs.flags)
-
-
-def _depths(scene: Scene, fc: FrozenContacts, q_all) -> Float[Array, " C"]:
+def _acting(scene: Scene, fc: ContactList, q_all, depth_mask: bool) -> ContactList:
+    """The list with the contacts that may act: all listed ones (the clipped law ``max(0,
+    c Delta + mu dDelta)`` switches them off, continuously), or those with ``Delta > 0``
+    when `depth_mask` or when tension is not clipped."""
+    if not (depth_mask or scene.config.clip_tension is False):
+        return fc
     sh = scene.shapes
     rho_a, rho_b = sh.rho[fc.body_a, fc.vertex], sh.rho[fc.body_b, fc.edge]
-    one = lambda qa, qb, ra, rb, eb: _depth(qa, qb, ra, rb, eb)[0]
-    return jax.vmap(one)(q_all[fc.body_a], q_all[fc.body_b], rho_a, rho_b, sh.e[fc.body_b, fc.edge])
-
-
-def _acting(scene: Scene, fc: FrozenContacts, q_all) -> Bool[Array, " C"]:
-    """Which listed contacts may act: all of them (the clipped law ``max(0, c Delta + mu
-    dDelta)`` switches them off, continuously), or those with ``Delta > 0`` when
-    ``fc.depth_mask`` or when tension is not clipped."""
-    if fc.depth_mask or not scene.config.clip_tension:
-        return fc.listed & (_depths(scene, fc, q_all) > 0.0)
-    return fc.listed
-
-
-def frozen_forces(scene: Scene, fc: FrozenContacts, q_all, v_all, h) -> ContactForces:
-    """Forces of the frozen list at body poses and velocities ``(bodies, 3)``: a listed
-    contact acts as :func:`_acting` says; ``h`` (s) is the step of the stick law."""
-    mask = _acting(scene, fc, q_all)
-    return contact_forces(
-        scene.shapes, scene.params, scene.config, q_all, v_all,
-        fc.body_a, fc.body_b, fc.vertex, fc.edge, mask, fc.xi, h,
-    )  # fmt: skip
-
-
-def _grain_forces(scene: Scene, fc: FrozenContacts, t, q, v, h):
-    """Contact plus gravity loads on the grains ``(grains, 3)`` (N, N, N m per m) and the
-    contact forces."""
-    q_all, v_all = all_bodies(scene, t, q, v)
-    cf = frozen_forces(scene, fc, q_all, v_all, h)
-    load = body_loads(scene.n_bodies, q_all, cf)[: scene.n_grains]
-    if scene.config.gravity:
-        load = load.at[:, 1].add(-scene.shapes.mass[: scene.n_grains] * scene.params.g)
-    return load, cf
-
-
-def _mass(scene: Scene) -> Float[Array, "grains 3"]:
-    g = scene.n_grains
-    return jnp.stack([scene.shapes.mass[:g]] * 2 + [scene.shapes.inertia[:g]], axis=1)
+    one = lambda qa, qb, ra, rb, eb: depth(qa, qb, ra, rb, eb)[0]
+    d = jax.vmap(one)(q_all[fc.body_a], q_all[fc.body_b], rho_a, rho_b, sh.e[fc.body_b, fc.edge])
+    return fc.with_mask(fc.mask & (d > 0.0))
 
 
 # --- Park's formulas ----------------------------------------------------------------------
@@ -249,6 +165,7 @@ class _History(eqx.Module):
     v_pred: Float[Array, "grains 3"] | None = None
     a1: float = eqx.field(static=True, default=A1)
     a0: float = eqx.field(static=True, default=A0)
+    depth_mask: bool = eqx.field(static=True, default=False)
 
     def velocity(self, q):
         return (self.a1 / self.h) * q + self.hq
@@ -264,14 +181,15 @@ def _known_part(y0, y1, y2, h, method: Method):
     return -(15.0 * y0 - 6.0 * y1 + y2) / (6.0 * h)
 
 
-def _history(q0, v0, st: ParkState, h, method: Method = "park") -> _History:
+def _history(q0, v0, st: ParkState, h, method: Method = "park", depth_mask=False) -> _History:
     """The known part of a step of ``h`` (s) from ``(q0, v0)`` and the history of ``st``
     (spaced at ``h``: resample it first, :func:`resample_history`)."""
     hq = _known_part(q0, st.q1, st.q2, h, method)
     hv = _known_part(v0, st.v1, st.v2, h, method)
     pred = lambda y0, y1, y2: 3.0 * y0 - 3.0 * y1 + y2
     return _History(
-        hq, hv, pred(q0, st.q1, st.q2), h, pred(v0, st.v1, st.v2), _A1[method], _A0[method]
+        hq, hv, pred(q0, st.q1, st.q2), h, pred(v0, st.v1, st.v2), _A1[method], _A0[method],
+        depth_mask,
     )  # fmt: skip
 
 
@@ -305,17 +223,20 @@ def _respaced(q0, v0, st: ParkState, h) -> ParkState:
     )  # fmt: skip
 
 
-def park_residual(scene: Scene, fc: FrozenContacts, t1, q, hist: _History):
-    """``R(q) = M a(q) - F(q, v(q), t1)`` ``(grains, 3)`` (N, N, N m per m) on the frozen
-    list, and the contact forces."""
-    load, cf = _grain_forces(scene, fc, t1, q, hist.velocity(q), hist.h)
-    return _mass(scene) * hist.acceleration(q) - load, cf
+def park_residual(scene: Scene, fc: ContactList, t1, q, hist: _History):
+    """``R(q) = M a(q) - F(q, v(q), t1)`` ``(grains, 3)`` (N, N, N m per m) on the step's
+    contact list, the contact forces and the boundary reactions."""
+    v = hist.velocity(q)
+    if hist.depth_mask or not scene.config.clip_tension:
+        fc = _acting(scene, fc, all_bodies(scene, t1, q, v)[0], True)
+    load, cf, reactions = loads(scene, t1, q, v, fc, hist.h)
+    return mass_matrix(scene) * hist.acceleration(q) - load, cf, reactions
 
 
 def taylor_history(scene: Scene, t0, q0, v0, cs: ContactState, h) -> ParkState:
     """A fresh :class:`ParkState`: Taylor history at ``t0`` spaced at step ``h`` (s), with the
     acceleration from the explicit forces (friction history of ``cs``, no stick increment)."""
-    load, _, _, _ = loads(scene, t0, q0, v0, cs, jnp.zeros((), q0.dtype))
+    load = fresh_loads(scene, t0, q0, v0, cs, jnp.zeros((), q0.dtype))[0]
     a = accelerations(scene, load)
     back = lambda j: (q0 - j * h * v0 + 0.5 * (j * h) ** 2 * a, v0 - j * h * a)
     (q1, v1), (q2, v2) = back(1.0), back(2.0)
@@ -327,29 +248,30 @@ def taylor_history(scene: Scene, t0, q0, v0, cs: ContactState, h) -> ParkState:
 # --- iteration matrices -------------------------------------------------------------------
 
 
-def _contact_blocks(scene: Scene, fc: FrozenContacts, q_all, v_all, h):
+def _contact_blocks(scene: Scene, fc: ContactList, q_all, v_all, h):
     """``K_ii``, ``C_ii`` ``(bodies, 3, 3)``: derivatives of each contact's load on its two
-    bodies with respect to the same body's pose and velocity, summed per body."""
-    mask = _acting(scene, fc, q_all)
+    bodies with respect to the same body's pose and velocity (``jax.jacfwd`` over that one
+    contact's inputs on the step's contact list), summed per body."""
 
-    def one(a, b, vertex, edge, on, xi):
-        two = jnp.stack([a, b])
+    def one(c: ContactList):
+        two = jnp.stack([c.body_a, c.body_b])
         sub = jax.tree_util.tree_map(lambda x: x[two], scene.shapes)
         col = lambda x: jnp.reshape(x, (1,))
         i0, i1 = jnp.zeros(1, jnp.int32), jnp.ones(1, jnp.int32)
+        single = ContactList(
+            i0, i1, col(c.vertex), col(c.edge), col(c.mask), col(c.xi), col(c.pair),
+            col(c.slot),
+        )  # fmt: skip
 
         def load(q2, v2):
-            cf = contact_forces(
-                sub, scene.params, scene.config, q2, v2, i0, i1, col(vertex), col(edge),
-                col(on), col(xi), h,
-            )  # fmt: skip
+            cf = contact_forces(sub, scene.params, scene.config, q2, v2, single, h)
             return body_loads(2, q2, cf)
 
         jq, jv = jax.jacfwd(load, argnums=(0, 1))(q_all[two], v_all[two])
         own = lambda j: jnp.stack([j[0, :, 0, :], j[1, :, 1, :]])
         return own(jq), own(jv)
 
-    kb, cb = jax.vmap(one)(fc.body_a, fc.body_b, fc.vertex, fc.edge, mask, fc.xi)
+    kb, cb = jax.vmap(one)(fc)
     total = lambda blk: (
         jnp.zeros((scene.n_bodies, 3, 3), blk.dtype).at[fc.body_a].add(blk[:, 0])
         .at[fc.body_b].add(blk[:, 1])
@@ -357,13 +279,14 @@ def _contact_blocks(scene: Scene, fc: FrozenContacts, q_all, v_all, h):
     return total(kb), total(cb)
 
 
-def block_matrix(scene: Scene, fc: FrozenContacts, t1, q, hist: _History):
+def block_matrix(scene: Scene, fc: ContactList, t1, q, hist: _History):
     """Per-grain blocks ``G_i = M_i a0/h^2 - (a1/h) C_ii - K_ii`` ``(grains, 3, 3)`` (the
     method's ``a1``, ``a0`` from `hist`)."""
     q_all, v_all = all_bodies(scene, t1, q, hist.velocity(q))
+    fc = _acting(scene, fc, q_all, hist.depth_mask)
     k, c = _contact_blocks(scene, fc, q_all, v_all, hist.h)
     g = scene.n_grains
-    m = jax.vmap(jnp.diag)(_mass(scene)) * (hist.a0 / hist.h**2)
+    m = jax.vmap(jnp.diag)(mass_matrix(scene)) * (hist.a0 / hist.h**2)
     return m - (hist.a1 / hist.h) * c[:g] - k[:g]
 
 
@@ -383,7 +306,7 @@ def iteration_matrix(kind: JacobianKind, scene, fc, t1, q, hist):
 def _apply(kind: JacobianKind, scene, hist, mat, r):
     """The increment ``-G^{-1} R`` ``(grains, 3)`` for a matrix from :func:`iteration_matrix`."""
     if kind == "none":
-        return -r / (_mass(scene) * (hist.a0 / hist.h**2))
+        return -r / (mass_matrix(scene) * (hist.a0 / hist.h**2))
     if kind == "block":
         return -jnp.einsum("gij,gj->gi", mat, r)
     return -jax.scipy.linalg.lu_solve(mat, r.reshape(-1)).reshape(r.shape)
@@ -419,7 +342,7 @@ def _scaled_norm(scene: Scene, dq, q, atol, rtol):
     return jax.lax.stop_gradient(jnp.max(err))
 
 
-class Park(diffrax.AbstractSolver):
+class Park(GrainSolver):
     """Park's implicit method for the grain equations, as a diffrax solver (fixed or
     adaptive step).
 
@@ -504,7 +427,7 @@ class Park(diffrax.AbstractSolver):
     def init(self, terms, t0, t1, y0: Kin, args) -> ParkState:
         return taylor_history(args, t0, y0.q, y0.v, init_contacts(args, y0.q), t1 - t0)
 
-    def wrap_contacts(self, scene: Scene, state, dt) -> ParkState:
+    def start(self, scene: Scene, state, dt) -> ParkState:
         """The solver state to start from a :class:`State` with step ``dt`` (s): its
         contacts if they already are a :class:`ParkState` (a continued run), else a Taylor
         history at ``state.t`` keeping the friction history of its :class:`ContactState`."""
@@ -513,26 +436,34 @@ class Park(diffrax.AbstractSolver):
         dt = jnp.asarray(dt, state.q.dtype)
         return taylor_history(scene, state.t, state.q, state.v, state.contacts, dt)
 
+    wrap_contacts = start
+
+    def contacts(self, solver_state: ParkState) -> ContactState:
+        return solver_state.contacts
+
     def step(self, terms, t0, t1, y0: Kin, args, solver_state: ParkState, made_jump):
         if not isinstance(solver_state, ParkState):
             raise TypeError(
                 "Park needs a ParkState as solver state, got "
-                f"{type(solver_state).__name__}: use park_solve(...) or "
-                "jb.solve(scene, park_state(scene, state, dt), ..., solver=Park())"
+                f"{type(solver_state).__name__}: run it through jaxballast.solve"
             )
         scene = args
         h = t1 - t0
         st = _respaced(y0.q, y0.v, solver_state, h)
-        hist = _history(y0.q, y0.v, st, h, self.method)
+        hist = _history(y0.q, y0.v, st, h, self.method, self.depth_mask)
         q_all, _ = all_bodies(scene, t1, hist.q_pred, y0.v)
-        fc, cs = freeze_contacts(scene, q_all, st.contacts, self.depth_mask)
+        fc, cs = detect(scene, q_all, st.contacts)
         it = self._iterate(scene, fc, t1, hist)
         v1 = hist.velocity(it.q)
-        cs = _store_history(cs, fc, it.cf)
+        cs = commit(cs, fc, it.cf)
         failed = ~it.done
-        status = status_code(scene, cs, it.q, v1, y0.status)
-        status = jnp.where(failed, status.astype(jnp.int32) | NEWTON, status).astype(status.dtype)
-        y1 = Kin(it.q, v1, status)
+        extra = jnp.where(failed, NEWTON, 0)
+        obs = None
+        if y0.obs is not None:
+            q_end, _ = all_bodies(scene, t1, it.q, v1)
+            reactions = body_loads(scene.n_bodies, q_end, it.cf)[scene.n_grains :]
+            obs = observe(scene, it.cf, reactions)
+        y1 = Kin(it.q, v1, step_status(scene, cs, it.q, v1, y0.status, extra), obs)
         new = ParkState(
             cs, y0.q, st.q1, y0.v, st.v1, jnp.asarray(h, y0.q.dtype), it.k,
             st.total_iters + it.k, st.failed + failed.astype(jnp.int32), st.steps + 1,
@@ -546,7 +477,8 @@ class Park(diffrax.AbstractSolver):
         c = _MILNE[self.method]
         bad = failed | ~(jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.v)))
         est = lambda y, pred: jnp.where(bad, jnp.inf, c * (y - pred))
-        return Kin(est(y1.q, hist.q_pred), est(y1.v, hist.v_pred), jnp.zeros_like(y1.status))
+        zero = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)
+        return Kin(est(y1.q, hist.q_pred), est(y1.v, hist.v_pred), zero(y1.status), zero(y1.obs))
 
     def func(self, terms, t0, y0: Kin, args):
         return terms.vf(t0, y0, args)
@@ -584,7 +516,7 @@ class Park(diffrax.AbstractSolver):
         predictor is not in the predictor's blocks, and without it the iteration diverges
         for that body (at ``h k_c = 0.7`` 7 % of the steps failed with the predictor's blocks
         alone, 0.05 % with the rebuild)."""
-        r, cf = park_residual(scene, fc, t1, c.q, hist)
+        r, cf, _ = park_residual(scene, fc, t1, c.q, hist)
         mat = c.mat
         if self.refresh == "iteration":
             mat = iteration_matrix(self.jacobian, scene, fc, t1, c.q, hist)
@@ -607,82 +539,13 @@ class Park(diffrax.AbstractSolver):
 # --- entry points -------------------------------------------------------------------------
 
 
-@eqx.filter_jit
 def park_state(scene: Scene, state, dt):
     """``state`` (a :class:`State`) with its contacts replaced by a :class:`ParkState`
-    (:meth:`Park.wrap_contacts`), so that
-    ``jb.solve(scene, park_state(scene, state, dt), n, dt, solver=Park())`` runs as is.
-
-    Note: ``jb.solve`` stops at the first raised status bit, :data:`NEWTON` included; use
-    :func:`park_solve` to go on past Newton failures."""
-    return dataclasses.replace(state, contacts=Park().wrap_contacts(scene, state, dt))
+    (:meth:`Park.start`). :func:`jaxballast.solve` does this itself; use it to inspect or
+    to hand-build the start of an implicit run."""
+    return dataclasses.replace(state, contacts=_start(scene, state, dt))
 
 
 @eqx.filter_jit
-def park_solve(
-    scene: Scene,
-    state,
-    n_steps: int,
-    dt,
-    *,
-    solver: Park | None = None,
-    n_saves: int = 0,
-    adjoint: diffrax.AbstractAdjoint | None = None,
-    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
-    max_steps: int | None = None,
-):
-    """Integrate ``n_steps`` fixed Park steps of ``dt`` (s) from ``state`` (a :class:`State`
-    whose contacts are a :class:`ContactState`, started with a Taylor history, or a
-    :class:`ParkState` from an earlier run, continued).
-
-    Like :func:`jaxballast.solve`, but a Newton failure (status bit :data:`NEWTON`) does not
-    stop the solve; only overflow and non-finite states do.
-
-    With an adaptive `stepsize_controller` (e.g. ``diffrax.PIDController(rtol=1e-4,
-    atol=1e-6, pcoeff=0.3, icoeff=0.3)``) the solve runs to ``t0 + n_steps dt`` starting
-    with step ``dt``, in at most `max_steps` steps, accepted and rejected (default
-    ``n_steps + 1``); ``solution.steps`` counts both, ``park.steps`` the accepted ones.
-
-    **Returns:** ``(solution, park)``: a :class:`Solution` (its ``final.contacts`` is the
-    plain :class:`ContactState`) and the final :class:`ParkState` (history and counters).
-    """
-    from .._simulate import _vector_field, fixed_grid
-
-    solver = Park() if solver is None else solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    dt = jnp.asarray(dt, state.q.dtype)
-    hard = Status.OVERFLOW | Status.NONFINITE
-    stop = lambda t, y, args, **kw: (y.status.astype(jnp.int32) & hard) > 0
-    controller, dt0 = fixed_grid(state.t, dt, n_steps, stepsize_controller)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_vector_field), solver, state.t, state.t + n_steps * dt, dt0,
-        Kin(state.q, state.v, jnp.zeros((), state.q.dtype)), args=scene,
-        saveat=_saveat(state.t, dt, n_steps, n_saves), stepsize_controller=controller,
-        max_steps=n_steps + 1 if max_steps is None else max_steps,
-        solver_state=solver.wrap_contacts(scene, state, dt), event=diffrax.Event(stop),
-        throw=False, adjoint=adjoint,
-    )  # fmt: skip
-    return _solution(sol, n_saves), sol.solver_state
-
-
-def _saveat(t0, dt, n_steps: int, n_saves: int) -> diffrax.SaveAt:
-    """The final state, ``n_saves`` evenly spaced states, the solver state."""
-    subs = [diffrax.SubSaveAt(t1=True)]
-    if n_saves:
-        subs.append(diffrax.SubSaveAt(ts=t0 + dt * jnp.round(jnp.linspace(1, n_steps, n_saves))))
-    return diffrax.SaveAt(subs=subs, solver_state=True)
-
-
-def _solution(sol, n_saves: int):
-    """A :class:`Solution` whose final state holds the plain :class:`ContactState`."""
-    from .._simulate import Solution, State
-
-    final_y = jax.tree_util.tree_map(lambda a: a[0], sol.ys[0])
-    final = State(sol.ts[0][0], final_y.q, final_y.v, sol.solver_state.contacts)
-    empty = lambda tree: jax.tree_util.tree_map(lambda a: a[:0], tree)
-    saved_t, saved = (sol.ts[1], sol.ys[1]) if n_saves else (sol.ts[0][:0], empty(sol.ys[0]))
-    return Solution(
-        ts=saved_t, q=saved.q, v=saved.v, final=final,
-        status=final_y.status.astype(jnp.int32), settled=jnp.zeros((), bool),
-        steps=sol.stats["num_steps"],
-    )  # fmt: skip
+def _start(scene, state, dt):
+    return Park().start(scene, state, dt)

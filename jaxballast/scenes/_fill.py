@@ -12,7 +12,8 @@ from .._boundaries import box_polygons
 from .._config import Capacity, Params, PhysicsConfig
 from .._grading import Grading, generate_polygons
 from .._scene import Scene, default_capacity, make_scene
-from .._simulate import Run, Settle, initial_state, simulate, stable_step
+from .._simulate import initial_state, simulate, stable_step
+from .._state import Run, Settle
 
 __all__ = ["FillSpec", "place_above", "fill_scene", "fill"]
 
@@ -115,7 +116,7 @@ def fill(
 
     Settled means a kinetic energy below that of every grain moving at ``settle_speed``
     (m/s). ``dt`` defaults to :func:`stable_step` for the scene."""
-    dt = float(stable_step(scene.params, scene.shapes, scene.n_grains)) if dt is None else dt
+    dt = float(stable_step(scene)) if dt is None else dt
     mass = float(np.asarray(scene.shapes.mass[: scene.n_grains]).sum())
     settle = Settle(kinetic_energy=0.5 * mass * settle_speed**2, min_time=0.1)
     return simulate(scene, state, t_max, dt, n_saves=n_saves, settle=settle, progress=progress)

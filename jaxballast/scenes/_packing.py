@@ -18,7 +18,8 @@ from .._boundaries import box_polygons
 from .._config import Params, PhysicsConfig
 from .._geometry import world_vertices
 from .._scene import Scene, default_capacity, make_scene
-from .._simulate import State, initial_state, simulate, stable_step
+from .._simulate import initial_state, simulate, stable_step
+from .._state import State
 from ._fill import FillSpec, fill, fill_scene
 
 __all__ = ["grain_polygons", "tile_bed", "filled_bed", "settled_packing"]
@@ -97,6 +98,6 @@ def settled_packing(
         tiled, walls, params=scene0.params, config=scene0.config,
         capacity=default_capacity(len(tiled), skin=scene0.capacity.skin),
     )  # fmt: skip
-    dt = float(stable_step(scene.params, scene.shapes, scene.n_grains))
+    dt = float(stable_step(scene))
     run = simulate(scene, initial_state(scene, q0), relax_time, dt)
     return run.scene, run.final, (0.0, 0.0, width, 1.5 * height)
