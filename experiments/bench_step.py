@@ -164,7 +164,7 @@ def scan_steps(scene: jb.Scene, n_steps: int, solver=None):
 
 
 def bench_scan(scene, state, dt, n_steps, repeats) -> dict:
-    from jaxballast._dynamics import Kin
+    from jaxballast import Kin
 
     kin = Kin(state.q, state.v, jnp.zeros((), state.q.dtype))
     h = jnp.asarray(dt, state.q.dtype)
@@ -177,7 +177,7 @@ def bench_scan(scene, state, dt, n_steps, repeats) -> dict:
 
 def bench_solve(scene, state, dt, n_steps, repeats) -> dict:
     h = jnp.asarray(dt, state.q.dtype)
-    fn = lambda st, h: jb.solve(scene, st, n_steps, h)
+    fn = lambda st, h: jb.solve(scene, st, n_steps * h, h, max_steps=n_steps + 1)
     run, compile_s = _compiled(fn, state, h)
     times = _times(run, (state, h), repeats)
     return dict(compile_s=compile_s, times=times, status=int(run(state, h).status))
@@ -207,7 +207,7 @@ def row(n, dtype, res, n_steps, need, cap, kind, integrator="explicit", dt=None,
 def implicit_solvers() -> dict:
     """The implicit variants by CLI name (default Newton settings: max_iters 8, kappa 0.05,
     atol = rtol = 1e-7)."""
-    from jaxballast.integrators._park import Park
+    from jaxballast import Park
 
     return {
         "park-block": Park(),
@@ -237,13 +237,14 @@ def iteration_parts(scene, solver, kin, st, h, n, repeats) -> dict:
     of `solver`'s iteration matrix."""
     import equinox as eqx
 
+    from jaxballast._contacts import detect as detect_contacts
     from jaxballast._dynamics import all_bodies
-    from jaxballast.integrators._park import _history, _increment, freeze_contacts, park_residual
+    from jaxballast.integrators._park import _history, _increment, park_residual
 
     def detect(kin, st, h):
-        hist = _history(kin.q, kin.v, st, h, solver.method)
+        hist = _history(kin.q, kin.v, st, h, solver.method, solver.depth_mask)
         q_all, _ = all_bodies(scene, h, hist.q_pred, kin.v)
-        return freeze_contacts(scene, q_all, st.contacts, solver.depth_mask)[0], hist
+        return detect_contacts(scene, q_all, st.contacts)[0], hist
 
     fc, hist = eqx.filter_jit(detect)(kin, st, h)
 
@@ -282,8 +283,7 @@ def unrolled_iteration_ms(scene, solver, kin, st, h, n_steps, repeats, ks=(2, 8)
 def bench_park(scene, state, solver, dts, n_steps, repeats, unrolled=False) -> list[dict]:
     """Compile once (the step is traced), then time each step of `dts` (s); with `unrolled`
     also the in-step cost of one iteration (:func:`unrolled_iteration_ms`, first step)."""
-    from jaxballast._dynamics import Kin
-    from jaxballast.integrators._park import park_state
+    from jaxballast import Kin, park_state
 
     kin = Kin(state.q, state.v, jnp.zeros((), state.q.dtype))
     hs = [jnp.asarray(dt, state.q.dtype) for dt in dts]
@@ -337,7 +337,7 @@ def profile(scene, state, dt, repeats) -> list[dict]:
     hits = hits_of(world, idx, cand_slot)
     cf, _ = C.update_contacts(scene, q_all, v_all, cs, h)
     stages = {
-        "maybe_rebuild (no rebuild)": (lambda q, c: C._maybe_rebuild(scene, q, c), (state.q, cs)),
+        "refresh_pairs (no rebuild)": (lambda q, c: C.refresh_pairs(scene, q, c), (state.q, cs)),
         "neighbour list build (on rebuild)": (lambda q: C._build_pairs(scene, q), (state.q,)),
         "to_world": (lambda q: NP.to_world(scene.shapes, q), (q_all,)),
         "all_pairs (grain-boundary mask)": (lambda q, c: C.all_pairs(scene, q, c), (q_all, cs)),
@@ -355,12 +355,16 @@ def profile(scene, state, dt, repeats) -> list[dict]:
                 scene.config,
                 q,
                 v,
-                cf.body_a,
-                cf.body_b,
-                jnp.zeros_like(cf.body_a),
-                jnp.zeros_like(cf.body_a),
-                cf.mask,
-                cf.xi,
+                F.ContactList(
+                    cf.body_a,
+                    cf.body_b,
+                    jnp.zeros_like(cf.body_a),
+                    jnp.zeros_like(cf.body_a),
+                    cf.mask,
+                    cf.xi,
+                    cf.pair,
+                    jnp.zeros_like(cf.body_a),
+                ),
                 h,
             ),  # fmt: skip
             (q_all, v_all),

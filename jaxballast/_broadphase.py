@@ -33,7 +33,7 @@ a batch of scenes):
 
 Overflow (more pairs than the buffer holds, or a bucket fuller than ``cell_capacity``) is
 flagged inside jit; the host entry point :func:`find_pairs` grows the capacity and retries
-(STYLE.md habit 4), so it is never silent.
+so it is never silent.
 """
 
 from __future__ import annotations

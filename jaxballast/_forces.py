@@ -27,8 +27,14 @@ from ._config import Params, PhysicsConfig
 from ._geometry import Shapes, rotation
 
 __all__ = [
-    "ContactList", "ContactForces", "contact_kinematics", "normal_force", "friction_force",
-    "contact_forces", "body_loads", "depth",
+    "ContactList",
+    "ContactForces",
+    "contact_kinematics",
+    "normal_force",
+    "friction_force",
+    "contact_forces",
+    "body_loads",
+    "depth",
 ]
 
 

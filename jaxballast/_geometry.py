@@ -1,6 +1,6 @@
 """Polygons: validation, mass properties, sensitivity-zone vertex tables, padded body tables.
 
-Conventions (numerics.md): polygons run counter-clockwise (interior to the left of each edge);
+Conventions: polygons run counter-clockwise (interior to the left of each edge);
 ``a x b = a_x b_y - a_y b_x``; ``perp(a) = (-a_y, a_x)``. A body's frame sits at its centroid;
 the world position of body-frame point ``rho`` is ``r + R(phi) rho``. Units: m, kg, s, rad.
 
@@ -309,7 +309,7 @@ def world_vertices(shapes: Shapes, q: Float[Array, "bodies 3"]) -> Float[Array, 
     return jnp.einsum("bij,bvj->bvi", rot, shapes.rho) + q[:, None, :2]
 
 
-# --- chamfering (paper: sharp corners are cut near the vertex; numerics.md §3.3) -------------
+# --- chamfering: sharp corners are cut near the vertex -----------------------------------
 
 _CHAMFER_PASSES = 6
 _CHAMFER_MAX_SHARE = 0.45  # the most of an adjacent edge one cut may take
@@ -348,7 +348,7 @@ def chamfer(
     if not (_is_real(cut_fraction) and 0.0 < cut_fraction <= _CHAMFER_MAX_SHARE):
         raise ValueError(f"cut_fraction must be in (0, 0.45]; got {cut_fraction!r}")
     v = validate_polygon(vertices, name="chamfer: vertices")
-    out = _chamfer_ccw(v, np.deg2rad(min_angle_deg), cut, cut_fraction)
+    out = chamfer_ccw(v, np.deg2rad(min_angle_deg), cut, cut_fraction)
     return validate_polygon(out, name="chamfer: result")
 
 
@@ -371,7 +371,7 @@ def interior_angles(vertices: np.ndarray) -> np.ndarray:
     return np.pi - turn
 
 
-def _chamfer_ccw(v, min_angle, cut, cut_fraction, passes=_CHAMFER_PASSES) -> np.ndarray:
+def chamfer_ccw(v, min_angle, cut, cut_fraction, passes=_CHAMFER_PASSES) -> np.ndarray:
     """Chamfer passes on a valid CCW polygon ``(n, 2)``; ``min_angle`` in rad. No validation."""
     for _ in range(passes):
         sharp = interior_angles(v) < min_angle

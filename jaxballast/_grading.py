@@ -31,7 +31,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
-from ._geometry import _chamfer_ccw, interior_angles, validate_polygon
+from ._geometry import chamfer_ccw, interior_angles, validate_polygon
 
 __all__ = ["Grading", "generate_polygons", "sieve_size", "principal_extents"]
 
@@ -303,7 +303,7 @@ def _attempt(rng, n_raw: int, elongation: float, nonconvex: bool, g: Grading):
     v = _stretch(v, elongation)
     theta = np.deg2rad(g.chamfer_angle_deg)
     if theta > 0:
-        v = _chamfer_ccw(v, theta, None, g.chamfer_fraction)
+        v = chamfer_ccw(v, theta, None, g.chamfer_fraction)
     return v, bool(interior_angles(v).min() >= theta - 1e-9)
 
 

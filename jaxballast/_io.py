@@ -77,7 +77,7 @@ def atomic_write(path, write: Callable[[io.BufferedWriter], None], overwrite: bo
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give a normal file's mode
+        os.chmod(tmp, 0o666 & ~umask())  # mkstemp makes 0600; give a normal file's mode
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -89,7 +89,7 @@ def atomic_write(path, write: Callable[[io.BufferedWriter], None], overwrite: bo
     return path
 
 
-def _umask() -> int:
+def umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
@@ -252,7 +252,7 @@ def save(
 
     The write is atomic. **Returns:** the path written.
     """
-    if not isinstance(scene, Scene) or not _is_state(state):
+    if not isinstance(scene, Scene) or not isinstance(state, State):
         raise TypeError(
             f"save: expected a Scene and a State; got {type(scene).__name__}, "
             f"{type(state).__name__}"
@@ -267,14 +267,6 @@ def save(
     header = _header(scene, state, tree, series, arrays, names)
     entries[_HEADER] = np.asarray(json.dumps(header))
     return atomic_write(path, lambda f: np.savez(f, **entries), overwrite)
-
-
-def _is_state(state) -> bool:
-    """Whether `state` is a :class:`State` (or a module with exactly its fields)."""
-    if isinstance(state, State):
-        return True
-    fields = [f.name for f in dataclasses.fields(State)]
-    return isinstance(state, eqx.Module) and [f.name for f in dataclasses.fields(state)] == fields
 
 
 _ZIP_MAGIC = b"PK"
@@ -362,7 +354,7 @@ def load(path) -> tuple[Scene, State]:
         if _names(err, path):
             raise
         raise _corrupt(path, f"its tree cannot be rebuilt ({type(err).__name__}: {err})") from err
-    if not isinstance(scene, Scene) or not _is_state(state):
+    if not isinstance(scene, Scene) or not isinstance(state, State):
         raise _corrupt(path, f"it holds a {type(scene).__name__} and a {type(state).__name__}")
     _check_shapes(path, scene, state)
     return scene, state
@@ -429,11 +421,10 @@ def _check_shapes(path, scene: Scene, state):
         lead = (n_bodies, n_vertices)[: max(1, min(2, np.ndim(a)))]
         expect(f"scene.shapes.{f.name}", a, lead + (None,) * max(0, np.ndim(a) - len(lead)))
     b = n_bodies - n
-    motion = {"pose0": (b, 3), "amplitude": (b, 3), "t_start": ()}
-    for f in dataclasses.fields(scene.motion):
-        a = getattr(scene.motion, f.name)
-        if isinstance(a, (jax.Array, np.ndarray)):
-            expect(f"scene.motion.{f.name}", a, motion.get(f.name, (b,)))
+    motion = {"pose0": (b, 3), "amplitude": (b, 3), "frequency": (b,), "phase": (b,)}
+    for name, shape in (motion | {"t_start": ()}).items():
+        if hasattr(scene.motion, name):
+            expect(f"scene.motion.{name}", getattr(scene.motion, name), shape)
     for f in dataclasses.fields(scene.params):
         a = getattr(scene.params, f.name)
         if isinstance(a, (jax.Array, np.ndarray)):

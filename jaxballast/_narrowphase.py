@@ -7,7 +7,7 @@ For a vertex ``x`` of body A and edge ``k`` of body B (world frame, ``d = x - p_
   reflex one;
 - end bound ``(x - p_{k+1}) x b_{k+1} >= 0`` at a convex vertex k+1, ``e_k . d <= l_k`` at a
   reflex one;
-- zone ``0 <= d^e_k <= delta_k`` and both bounds (numerics.md §3.1, with the OCR fixes);
+- zone ``0 <= d^e_k <= delta_k`` and both bounds;
 - optional entry test: A's outer bisector at ``x`` points into B through edge k
   (``nu_k . b^A > 0``) and crosses the edge inside ``0 <= t <= l_k``.
 
@@ -23,7 +23,7 @@ lie in the other body's (slightly grown) bounding box, the only ones that can be
 :func:`candidate_hits` runs the same per-vertex test (:func:`_vertex_hit`) on that compact list
 only, giving those slots the numbers :func:`pair_hits` would (all other slots are zero).
 
-Reference: the seed paper's method; corrections in numerics.md §3.
+The method is the sensitivity-zone vertex-in-polygon test described above.
 """
 
 from __future__ import annotations

@@ -124,6 +124,11 @@ def _check_args(scene, state, duration, dt, n_saves, solver):
     return d, h
 
 
+def _traced(tree) -> bool:
+    """Whether any leaf of `tree` is a tracer (inside jit, vmap or grad)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
 def _bucket(n: int) -> int:
     """``n`` rounded up to a power of two (at least 16): nearby durations share a program."""
     return max(16, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
@@ -159,6 +164,7 @@ def solve(
     max_steps: int | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
     progress: bool = False,
+    allow_unstable: bool = False,
 ) -> Solution:
     """Integrate ``duration`` seconds from ``state``. Pure and jit-compiled: ``jax.vmap``
     it over batches of scenes and states, differentiate it with ``jax.grad`` (checkpointed
@@ -189,6 +195,9 @@ def solve(
       choose).
     - `max_steps` (static): steps allowed, accepted and rejected; default the number of
       steps (four times that for an adaptive controller) rounded up to a power of two.
+    - `allow_unstable`: let the explicit scheme run above :func:`stable_step` (refused with
+      :class:`SimulationError` otherwise, when `dt` and the parameters are concrete: there
+      it ejects grains without producing a non-finite number).
 
     Failures are values (check ``solution.status`` or use :func:`simulate`): the solve
     stops early on overflow, a non-finite state or a solver that cannot go on
@@ -201,6 +210,9 @@ def solve(
     if series and n_saves == 0:
         raise ValueError("series=True needs n_saves >= 1 (the series are saved at those times)")
     grain = isinstance(solver, GrainSolver)
+    explicit = isinstance(solver, SemiImplicitEuler) and stepsize_controller is None
+    if explicit and h is not None and not _traced(scene.params):
+        _check_step(scene, h, allow_unstable)
     if stepsize_controller is None and not grain:
         stepsize_controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
     adaptive = stepsize_controller is not None and not isinstance(
@@ -358,7 +370,9 @@ def _solution(scene, solver, sol, n_saves, series, adaptive, grain) -> Solution:
         ts, saved = sol.ts[0][:0], jax.tree_util.tree_map(lambda a: a[:0], sol.ys[0])
     status = decode_status(final_y.status) | _result_bits(sol.result, adaptive)
     stats = dict(
-        accepted=sol.stats["num_accepted_steps"], rejected=sol.stats["num_rejected_steps"]
+        accepted=sol.stats["num_accepted_steps"],
+        rejected=sol.stats["num_rejected_steps"],
+        result=_code(sol.result),
     )
     if grain:
         contacts = sol.solver_state
@@ -376,8 +390,9 @@ def _solution(scene, solver, sol, n_saves, series, adaptive, grain) -> Solution:
         series=sol.ys[2] if series else {},
         final=State(t_final, final_y.q, final_y.v, contacts),
         status=status.astype(jnp.int32),
-        settled=jnp.asarray(sol.event_mask[1]) if isinstance(sol.event_mask, list | tuple)
-        and len(sol.event_mask) > 1 else jnp.zeros((), bool),
+        settled=jnp.asarray(sol.event_mask[1])
+        if isinstance(sol.event_mask, list | tuple) and len(sol.event_mask) > 1
+        else jnp.zeros((), bool),
         steps=sol.stats["num_steps"],
         stats=stats,
     )
@@ -426,16 +441,9 @@ def park_solve(scene, state, n_steps: int, dt, *, solver: Park | None = None, **
     return sol, sol.final.contacts
 
 
-def reference_solve(
-    scene, state, t_end, *, rtol=1e-6, atol=1e-8, dt0=None, n_saves: int = 0,
-    max_steps: int = 200_000, solver=None, adjoint=None, dtmin=None, dtmax=None,
-    series: bool = False,
-):  # fmt: skip
-    """A reference solution from ``state`` to ``t_end`` (s) with an adaptive diffrax solver
-    (default ``diffrax.Kvaerno5()``) under ``diffrax.PIDController(rtol, atol)``, steps
-    capped at `dtmax` (default ``1 / k_c``) and forced at `dtmin` when given. A thin alias
-    of :func:`solve`; the save grid splits ``t_end - state.t`` into 1024 units.
-    **Returns:** ``(solution, stats)`` (``stats`` also in ``solution.stats``)."""
+def _check_reference(state, t_end, rtol, atol, dt0, dtmin, dtmax, n_saves, max_steps):
+    """Raise ``ValueError`` naming a bad argument of :func:`reference_solve` (concrete values
+    only)."""
     for name, val in (("rtol", rtol), ("atol", atol)):
         v = _concrete(val)
         if v is not None and not (math.isfinite(v) and v > 0):
@@ -448,6 +456,24 @@ def reference_solve(
         raise ValueError(f"t_end must be a finite time (s); got {t_end!r}")
     if t0 is not None and t1 is not None and not t1 > t0:
         raise ValueError(f"t_end must be > state.t = {t0:g} s; got t_end = {t1:g} s")
+    if not (isinstance(n_saves, int) and n_saves >= 0):
+        raise ValueError(f"n_saves must be an integer >= 0; got {n_saves!r}")
+    if not (isinstance(max_steps, int) and max_steps >= 1):
+        raise ValueError(f"max_steps must be an integer >= 1; got {max_steps!r}")
+
+
+def reference_solve(
+    scene, state, t_end, *, rtol=1e-6, atol=1e-8, dt0=None, n_saves: int = 0,
+    max_steps: int = 200_000, solver=None, adjoint=None, dtmin=None, dtmax=None,
+    series: bool = False,
+):  # fmt: skip
+    """A reference solution from ``state`` to ``t_end`` (s) with an adaptive diffrax solver
+    (default ``diffrax.Kvaerno5()``) under ``diffrax.PIDController(rtol, atol)``, steps
+    capped at `dtmax` (default ``1 / k_c``) and forced at `dtmin` when given. A thin alias
+    of :func:`solve`; the save grid splits ``t_end - state.t`` into 1024 units.
+    **Returns:** ``(solution, stats)`` (``stats`` also in ``solution.stats``, with
+    ``steps`` and diffrax's ``result`` code)."""
+    _check_reference(state, t_end, rtol, atol, dt0, dtmin, dtmax, n_saves, max_steps)
     duration = jnp.asarray(t_end) - state.t
     controller = _reference_controller(scene, rtol, atol, dtmin, dtmax)
     sol = solve(
@@ -455,23 +481,24 @@ def reference_solve(
         else solver, n_saves=n_saves, series=series, stepsize_controller=controller,
         dt0=dt0, max_steps=max_steps, adjoint=adjoint,
     )  # fmt: skip
-    stats = dict(sol.stats, steps=sol.steps)
-    return sol, stats
+    return sol, dict(sol.stats, steps=sol.steps)
 
 
-def reference_simulate(scene, state, t_end: float, **kw):
+def reference_simulate(
+    scene, state, t_end: float, *, rtol=1e-6, atol=1e-8, dt0=None, n_saves: int = 0,
+    max_steps: int = 200_000, solver=None, dtmin=None, dtmax=None, **kw,
+):  # fmt: skip
     """:func:`reference_solve`, checked as :func:`simulate` checks (grows buffers, raises
     :class:`SimulationError` on a non-finite state or a solve that did not reach
     ``t_end``). **Returns:** ``(run, stats)``."""
-    rtol, atol = kw.pop("rtol", 1e-6), kw.pop("atol", 1e-8)
-    dtmin, dtmax = kw.pop("dtmin", None), kw.pop("dtmax", None)
-    solver = kw.pop("solver", None)
+    _check_reference(state, t_end, rtol, atol, dt0, dtmin, dtmax, n_saves, max_steps)
     controller = _reference_controller(scene, rtol, atol, dtmin, dtmax)
     t0 = float(state.t)
     run = simulate(
         scene, state, float(t_end) - t0, (float(t_end) - t0) / 1024,
-        solver=diffrax.Kvaerno5() if solver is None else solver,
-        stepsize_controller=controller, chunk_steps=1024, **kw,
+        solver=diffrax.Kvaerno5() if solver is None else solver, n_saves=n_saves,
+        stepsize_controller=controller, dt0=dt0, max_steps=max_steps, chunk_steps=1024,
+        **kw,
     )  # fmt: skip
     return run, dict(run.solution.stats, steps=run.solution.steps)
 
@@ -537,9 +564,11 @@ def simulate(
     adaptive = stepsize_controller is not None and not isinstance(
         stepsize_controller, diffrax.ConstantStepSize
     )
+    if dt0 is not None and not isinstance(dt0, str):
+        _check_time("dt0", dt0)
     n_total = max(1, round(d / h))
     k = _chunk(scene, n_total, chunk_steps)
-    steps = max_steps or (_bucket(4 * k + 16) if adaptive else _bucket(k + 1))
+    steps = _max_steps(max_steps, k * h, h, adaptive)
     n_columns = None
     if series and getattr(scene, "container", None) is not None:
         n_columns = _m.bed_columns(scene)
@@ -652,9 +681,10 @@ def _merge(pieces, grid, n_saves: int, series: bool) -> Solution:
     def gather(get):
         rows = []
         template = get(last)
+        missing = lambda a: jnp.full_like(a[0], jnp.inf)  # a save past an early stop
         for p in pick:
             if p is None:
-                rows.append(jax.tree_util.tree_map(lambda a: jnp.full_like(a[0], jnp.inf), template))
+                rows.append(jax.tree_util.tree_map(missing, template))
             else:
                 rows.append(jax.tree_util.tree_map(lambda a, i=p[1]: a[i], get(p[0])))
         if not rows:
@@ -662,7 +692,8 @@ def _merge(pieces, grid, n_saves: int, series: bool) -> Solution:
         return jax.tree_util.tree_map(lambda *r: jnp.stack(r), *rows)
 
     ts = gather(lambda s: s.ts)
-    stats = {k: sum(int(p[2].stats[k]) for p in pieces) for k in last.stats}
+    stats = {k: sum(int(p[2].stats[k]) for p in pieces) for k in last.stats if k != "result"}
+    stats["result"] = int(last.stats["result"])
     if "newton_iters" in stats:  # Park counters are cumulative in its state
         stats["newton_iters"] = int(last.stats["newton_iters"])
         stats["newton_failed"] = int(last.stats["newton_failed"])
@@ -721,11 +752,11 @@ def _mechanical_energy(scene: Scene, state: State):
 
 def _check_step(scene: Scene, dt: float, allow_unstable: bool):
     """Refuse an explicit step above :func:`stable_step` (unless `allow_unstable`)."""
-    limit = float(stable_step(scene, safety=1.0))
+    limit = float(np.min(np.asarray(stable_step(scene, safety=1.0))))
     if dt > limit * (1 + 1e-9) and not allow_unstable:
         raise SimulationError(
-            f"the step dt = {dt:g} s is above the stable explicit step {limit:g} s of this "
-            "scene (stable_step(scene, safety=1)); above it the explicit scheme ejects grains "
+            f"the step dt = {dt:g} s is above the stable step of the explicit scheme, {limit:g} s "
+            "for this scene (stable_step(scene, safety=1)); above it the scheme ejects grains "
             "without an error. Lower dt, use solver=Park(), or pass allow_unstable=True"
         )
 
@@ -767,7 +798,10 @@ def _report_depth(flags: Flags, warn_depth: float):
 
 
 def stable_step(
-    scene_or_params, shapes=None, n_grains: int | None = None, packing: float | None = None,
+    scene_or_params,
+    shapes=None,
+    n_grains: int | None = None,
+    packing: float | None = None,
     safety: float = 0.9,
 ) -> Float[Array, ""]:
     r"""A stable explicit step (s) for a scene: ``stable_step(scene)`` (or, older form,

@@ -1,11 +1,8 @@
 """The ``jaxballast`` command. ``jaxballast fill`` drops grains into a box until they settle,
 prints headline metrics and writes pictures, metrics and the final state.
 
-The bed region. Porosity is measured in the box interior ``x0 <= x <= x1`` (between the
-walls) from the floor ``y = 0`` up to ``h - d``: ``h`` is the bed's surface height, the mean
-over columns one mean grain size wide of :func:`~jaxballast._metrics.surface_height`, and
-``d`` the mean grain size (mean circumscribed diameter ``2 R``). Leaving out the top grain
-layer keeps the loose, uneven surface out of the bed's porosity. A bed lower than one grain
+The metrics are the library's (:mod:`jaxballast.metrics`), porosity in its bed region; the
+series are saved inside the solve (``simulate(..., series=True)``). A bed lower than one grain
 size has no region (porosity ``null``).
 
 Checks and safety. Every argument is checked before anything is simulated, and a bad one
@@ -267,7 +264,7 @@ def _time_step(scene) -> float:
     """The time step (s) the run will use: the one :func:`~jaxballast.scenes.fill` picks."""
     from . import stable_step
 
-    return float(stable_step(scene.params, scene.shapes, scene.n_grains))
+    return float(stable_step(scene))
 
 
 def _at_least(x: float) -> str:
@@ -303,124 +300,73 @@ def _simulate_fill(args, scene, state, box) -> dict:
     from .scenes import fill
 
     start = time.perf_counter()
-    run = fill(scene, state, t_max=args.t_max, n_saves=50, progress=args.progress)
+    run = fill(scene, state, t_max=args.t_max, n_saves=50, progress=args.progress, series=True)
     jax.block_until_ready(run.final.q)
     wall = time.perf_counter() - start
-    geo = _bed_geometry(run.scene, run.final, box)
-    metrics = _headline(run, state, geo, wall)
-    series = _series(run, state, geo)
-    config = _run_config(args, run, geo)
-    return dict(run=run, geo=geo, metrics=metrics, series=series, config=config, color=args.color)
+    metrics = _headline(run, state, wall)
+    series = _series(run, state)
+    config = _run_config(args, run)
+    return dict(run=run, metrics=metrics, series=series, config=config, color=args.color)
 
 
-def _all_bodies(scene, state):
-    from ._dynamics import all_bodies
-
-    return all_bodies(scene, state.t, state.q, state.v)
-
-
-def _mean_grain_size(scene) -> float:
-    """Mean circumscribed diameter ``2 R`` (m) of the grains."""
-    return float(2.0 * jnp.mean(scene.shapes.radius[: scene.n_grains]))
-
-
-def _bed_height(scene, q_all, x_edges) -> jax.Array:
-    """Mean over columns of the surface height (m); an empty column counts as the floor."""
-    from ._metrics import surface_height
-
-    h = surface_height(scene.shapes, q_all, x_edges)
-    return jnp.mean(jnp.where(jnp.isfinite(h), h, 0.0))
-
-
-def _bed_geometry(scene, final, box) -> dict:
-    """Columns, bed height and the bed region ``(x0, 0, x1, h - d)`` of the settled bed."""
-    x0, y0, x1, _ = box
-    d = _mean_grain_size(scene)
-    n_cols = max(1, int(round((x1 - x0) / d)))
-    x_edges = jnp.linspace(x0, x1, n_cols + 1)
-    q_all, _ = _all_bodies(scene, final)
-    height = float(_bed_height(scene, q_all, x_edges))
-    top = height - d
-    region = (x0, y0, x1, top) if top > y0 else None
-    return dict(d=d, x_edges=x_edges, height=height, region=region)
-
-
-def _contact_stats(scene, state) -> dict:
-    from . import contacts_of
-    from ._metrics import coordination_number
-
-    cf = contacts_of(scene, state)
-    mag = jnp.where(cf.mask, jnp.linalg.norm(cf.force, axis=-1), 0.0)
-    z = coordination_number(scene.n_grains, cf.body_a, cf.body_b, cf.mask)
-    return dict(
-        coordination_number=float(z),
-        contacts=int(jnp.sum(cf.mask)),
-        max_contact_force=float(jnp.max(mag, initial=0.0)),
-    )
-
-
-def _headline(run, initial, geo, wall: float) -> dict:
-    """Headline metrics of the settled bed (SI units; see the module docstring)."""
-    from ._metrics import porosity, summary
+def _headline(run, initial, wall: float) -> dict:
+    """Headline metrics of the final bed (SI units; :func:`jaxballast.metrics.summary`)."""
+    from . import metrics
 
     scene, final, sol = run.scene, run.final, run.solution
-    q_all, v_all = _all_bodies(scene, final)
-    q0_all, _ = _all_bodies(scene, initial)
-    s = {k: float(v) for k, v in summary(scene.shapes, q_all, v_all, _region_or_box(geo)).items()}
-    region = geo["region"]
-    h0 = float(_bed_height(scene, q0_all, geo["x_edges"]))
+    s = metrics.summary(scene, final)
+    h0 = float(metrics.bed_height(scene, initial))
     return {
         "grains": scene.n_grains,
         "model_time_s": float(final.t),
         "settled": bool(sol.settled),
         "wall_time_s": wall,
         "steps": int(sol.steps),
-        "porosity": float(porosity(scene.shapes, q_all, jnp.asarray(region))) if region else None,
-        "bed_height_m": geo["height"],
-        "settlement_m": h0 - geo["height"],
+        "porosity": s["porosity"],
+        "bed_height_m": s["bed_height"],
+        "settlement_m": h0 - s["bed_height"],
         "kinetic_energy_J_per_m": s["kinetic_energy"],
         "cog_height_m": s["cog_height"],
         "mean_speed_m_per_s": s["mean_speed"],
         "max_speed_m_per_s": s["max_speed"],
-        **_contact_stats(scene, final),
+        "coordination_number": s["coordination_number"],
+        "contacts": int(s["contacts"]),
+        "max_contact_force": s["max_contact_force"],
     }
 
 
-def _region_or_box(geo) -> jax.Array:
-    """The bed region, or (no bed) one grain size of the box as a stand-in so that
-    :func:`~jaxballast._metrics.summary` stays finite (its porosity is then not reported)."""
-    x0, x1 = float(geo["x_edges"][0]), float(geo["x_edges"][-1])
-    return jnp.asarray(geo["region"] or (x0, 0.0, x1, geo["d"]))
+_BOUNDARY_NAMES = ("base", "left_wall", "right_wall")
 
 
-def _series(run, initial, geo) -> dict[str, np.ndarray]:
-    """Metric series over the initial state and the saved snapshots (finite times only)."""
-    from ._metrics import series as metric_series
+def _series(run, initial) -> dict[str, np.ndarray]:
+    """The series saved by the solve (finite times only), after the initial state's values;
+    boundary reactions as one ``(T,)`` series per body and component."""
+    from . import metrics
 
     scene, sol = run.scene, run.solution
     keep = np.isfinite(np.asarray(sol.ts))
-    ts = jnp.concatenate([initial.t[None], sol.ts[keep]])
-    qs = jnp.concatenate([initial.q[None], sol.q[keep]])
-    vs = jnp.concatenate([initial.v[None], sol.v[keep]])
-    qs_all, vs_all = _with_boundaries(scene, initial, qs, vs)
-    out = metric_series(scene.shapes, qs_all, vs_all, _region_or_box(geo))
-    if geo["region"] is None:
-        out.pop("porosity")
-    heights = jax.vmap(lambda q: _bed_height(scene, q, geo["x_edges"]))(qs_all)
-    return {"t": np.asarray(ts), "bed_height": np.asarray(heights)} | {
-        k: np.asarray(v) for k, v in out.items()
-    }
+    first = metrics.snapshot_series(
+        scene, initial.t, initial.q, initial.v, metrics.observed(scene, initial),
+        metrics.bed_columns(scene),
+    )  # fmt: skip
+    out = {"t": np.concatenate([[float(initial.t)], np.asarray(sol.ts)[keep]])}
+    for key, values in sol.series.items():
+        both = np.concatenate([np.asarray(first[key])[None], np.asarray(values)[keep]])
+        if key == "reactions":
+            for b in range(both.shape[1]):
+                name = _BOUNDARY_NAMES[b] if b < len(_BOUNDARY_NAMES) else f"boundary_{b}"
+                for c, comp in enumerate(("fx", "fy", "mz")):
+                    out[f"{name}_{comp}"] = both[:, b, c]
+        else:
+            out[key] = both
+    return out
 
 
-def _with_boundaries(scene, state, qs, vs):
-    """Append the (fixed) boundary poses and velocities to ``(T, grains, 3)`` snapshots."""
-    qb, vb = (a[scene.n_grains :] for a in _all_bodies(scene, state))
-    tile = lambda g, b: jnp.concatenate([g, jnp.broadcast_to(b, (g.shape[0],) + b.shape)], 1)
-    return tile(qs, qb), tile(vs, vb)
+def _run_config(args, run) -> dict:
+    from . import metrics
 
-
-def _run_config(args, run, geo) -> dict:
     scene = run.scene
+    region = [float(x) for x in metrics.bed_region(scene, run.final)]
     return {
         "n_grains": args.n,
         "seed": args.seed,
@@ -432,8 +378,8 @@ def _run_config(args, run, geo) -> dict:
         "physics": dataclasses.asdict(scene.config),
         "capacity": dataclasses.asdict(scene.capacity),
         "buffer_retries": run.retries,
-        "mean_grain_size_m": geo["d"],
-        "bed_region_m": list(geo["region"]) if geo["region"] else None,
+        "mean_grain_size_m": float(metrics.mean_grain_size(scene)),
+        "bed_region_m": region if region[3] > region[1] else None,
     }
 
 
@@ -480,21 +426,18 @@ def _json_safe(x):
 
 
 def _fill_figure(result):
-    from . import contacts_of, viz
-    from ._metrics import contact_force_per_grain, force_chain_segments
+    from . import metrics, viz
 
     run, color = result["run"], result["color"]
     scene, final = run.scene, run.final
-    q_all, v_all = _all_bodies(scene, final)
-    cf = contacts_of(scene, final)
+    q_all, v_all = metrics.bodies(scene, final)
     if color == "force":
-        values = contact_force_per_grain(scene.n_bodies, cf.body_a, cf.body_b, cf.force, cf.mask)
+        values = metrics.contact_force_per_grain(scene, final)
         label = "summed contact force (N/m)"
     else:
         values, label = jnp.linalg.norm(v_all[:, :2], axis=-1), "speed (m/s)"
     ax = viz.plot_grains(scene.shapes, q_all, values, label=label)
-    chains = force_chain_segments(q_all, cf.body_a, cf.body_b, cf.force, cf.mask, scene.n_grains)
-    viz.plot_force_chains(chains, ax=ax)
+    viz.plot_force_chains(metrics.force_chains(scene, final), ax=ax)
     ax.set_title(f"fill: {scene.n_grains} grains at t = {float(final.t):.3g} s")
     return ax
 
@@ -510,14 +453,14 @@ def _write_outputs(out: Path, result: dict, overwrite: bool):
     into a fresh temporary folder next to `out` and moved into place (:func:`_commit`) only
     once all four are complete. On any failure, Ctrl-C included, the temporary folder and
     any folders made for `out` are removed and what `out` held is left as it was."""
-    from ._io import _umask
+    from ._io import umask
 
     target = _real(out)
     made = _make_parents(target.parent)
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.tmp-"))
     done = False
     try:
-        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give a normal folder's mode
+        os.chmod(tmp, 0o777 & ~umask())  # mkdtemp makes 0700; give a normal folder's mode
         _write_all(tmp, result)
         _commit(tmp, target, overwrite)
         done = True

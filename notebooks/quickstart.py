@@ -25,7 +25,7 @@ jax.config.update("jax_enable_x64", True)  # float64, as the CLI's default
 import jax.numpy as jnp  # noqa: E402
 
 import jaxballast as jb  # noqa: E402
-from jaxballast import _metrics, viz  # noqa: E402
+from jaxballast import metrics, viz  # noqa: E402
 from jaxballast.scenes import FillSpec, fill, fill_scene  # noqa: E402
 
 SMOKE = os.environ.get("JAXBALLAST_SMOKE", "0") == "1"
@@ -47,26 +47,22 @@ print(f"t = {float(final.t):.3f} s after {int(run.solution.steps)} steps; "
 
 # %% [markdown]
 # ## Metrics
-# Metric functions take the poses of all bodies: the grains, then the (here fixed) boundaries.
+# `jb.metrics` takes the scene and a state (the walls are put where they are at the state's
+# time). Porosity is measured in the library's bed region: the box between its walls, from
+# the floor up to one grain size below the bed's surface.
 
 # %%
-shapes = run.scene.shapes
-q = jnp.concatenate([final.q, run.scene.motion.pose0])
-v = jnp.concatenate([final.v, jnp.zeros_like(run.scene.motion.pose0)])
-x0, y0, x1, _ = box
-height = float(jnp.mean(_metrics.surface_height(shapes, q, jnp.linspace(x0, x1, 9))))
-bed = jnp.array([x0, y0, x1, max(height, 1e-3)])
-print({k: round(float(val), 5) for k, val in _metrics.summary(shapes, q, v, bed).items()})
+print(metrics.summary(run.scene, final))
+print("bed region (m):", [round(float(x), 4) for x in metrics.bed_region(run.scene, final)])
 
 # %% [markdown]
 # ## Picture: grains coloured by contact force, with force chains
 
 # %%
-cf = jb.contacts_of(run.scene, final)
-force = _metrics.contact_force_per_grain(shapes.n_bodies, cf.body_a, cf.body_b, cf.force, cf.mask)
-ax = viz.plot_grains(shapes, q, force, label="summed contact force (N/m)")
-chains = _metrics.force_chain_segments(q, cf.body_a, cf.body_b, cf.force, cf.mask, N_GRAINS)
-viz.plot_force_chains(chains, ax=ax)
+q, _ = metrics.bodies(run.scene, final)
+force = metrics.contact_force_per_grain(run.scene, final)
+ax = viz.plot_grains(run.scene.shapes, q, force, label="summed contact force (N/m)")
+viz.plot_force_chains(metrics.force_chains(run.scene, final), ax=ax)
 viz.save(ax, OUT / "grains.png", overwrite=True)
 
 # %% [markdown]
@@ -76,7 +72,7 @@ viz.save(ax, OUT / "grains.png", overwrite=True)
 # %%
 jb.save(OUT / "state.npz", run.scene, final, overwrite=True)
 scene2, state2 = jb.load(OUT / "state.npz")
-dt = float(jb.stable_step(scene2.params, scene2.shapes, scene2.n_grains))
-a = jb.solve(run.scene, final, 50, dt).final
-b = jb.solve(scene2, state2, 50, dt).final
+dt = float(jb.stable_step(scene2))
+a = jb.solve(run.scene, final, 50 * dt, dt).final
+b = jb.solve(scene2, state2, 50 * dt, dt).final
 print("continued identically:", bool(jnp.array_equal(a.q, b.q) & jnp.array_equal(a.v, b.v)))

@@ -83,3 +83,22 @@ def triangulated_inertia(vertices, density: float) -> float:
         sides = np.sum((p - np.roll(p, 1, 0)) ** 2)
         total += m * sides / 36.0 + m * np.sum((p.mean(0) - centre) ** 2)
     return total
+
+
+def rect(cx, cy, w, h, phi=0.0) -> np.ndarray:
+    """CCW rectangle ``(4, 2)`` (m) of width ``w`` and height ``h`` centred at ``(cx, cy)``
+    and turned by ``phi`` (rad): the shared test grain."""
+    c, s = np.cos(phi), np.sin(phi)
+    base = np.array([[-w, -h], [w, -h], [w, h], [-w, h]], float) / 2
+    return base @ np.array([[c, -s], [s, c]]).T + [cx, cy]
+
+
+def square(cx, cy, side, phi=0.0) -> np.ndarray:
+    """CCW square ``(4, 2)`` (m) of side ``side`` centred at ``(cx, cy)``, turned by ``phi``."""
+    return rect(cx, cy, side, side, phi)
+
+
+def square_on(x, y_bottom, width) -> np.ndarray:
+    """CCW square ``(4, 2)`` (m) of side ``width`` centred at ``x`` whose bottom edge lies
+    at ``y_bottom``: a block standing on a floor there."""
+    return square(x, y_bottom + 0.5 * width, width)

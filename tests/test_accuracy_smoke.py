@@ -12,9 +12,11 @@ from pathlib import Path
 
 import pytest
 
+import jaxballast as jb
+
 RUN = Path(__file__).resolve().parents[1] / "experiments" / "accuracy_vs_time" / "run.py"
 FIG6 = {"explicit": [4, 8], "park_block": [2, 4]}  # Kvaerno5: the slow test below
-NEWTON = 4  # status bit of a step whose Newton iteration did not converge (step accepted)
+NEWTON = int(jb.Status.NEWTON)  # a step whose Newton iteration did not converge (accepted)
 
 
 def _load():

@@ -1,5 +1,5 @@
 """The public surface: every exported name is documented, and the core never depends on the
-thin edges (``viz``, ``cli``, matplotlib) — STYLE.md habits 1 and 14."""
+thin edges (``viz``, ``cli``, matplotlib) (the core never imports them)."""
 
 import ast
 import importlib
@@ -97,7 +97,7 @@ def imported_modules(path: pathlib.Path) -> set[str]:
 def test_core_modules_never_import_viz_cli_or_matplotlib():
     offenders = {}
     for path in sorted(PACKAGE.rglob("*.py")):
-        if path.parent == PACKAGE and path.stem in EDGES:
+        if path.parent == PACKAGE and (path.stem in EDGES or path.stem == "__main__"):
             continue
         bad = {
             m
@@ -114,5 +114,57 @@ def test_import_scan_sees_relative_imports():
     viz = imported_modules(PACKAGE / "viz.py")
     assert any(m.split(".")[0] == "matplotlib" for m in viz)
     simulate = imported_modules(PACKAGE / "_simulate.py")
-    assert "jaxballast._config.Params" in simulate
+    assert "jaxballast._state.Kin" in simulate
     assert inspect.ismodule(importlib.import_module("jaxballast._config"))
+
+
+# Pipeline order: a module may import only modules listed before it (no import circle, and
+# the types in _state sit below everything that uses them).
+LAYERS = [
+    "_state", "_config", "_geometry", "_grading", "_boundaries", "_scene", "_broadphase",
+    "_narrowphase", "_forces", "_contacts", "_dynamics", "_metrics", "metrics",
+    "integrators._base", "integrators._explicit", "integrators._park", "integrators",
+    "_simulate", "scenes._fill", "scenes._packing", "scenes", "_io", "viz", "cli", "__main__",
+]  # fmt: skip
+
+
+def _own(name: str) -> str | None:
+    """The layer a ``jaxballast...`` import name belongs to (None for other packages)."""
+    if not name.startswith("jaxballast."):
+        return None
+    parts = name.split(".")[1:]
+    for k in (2, 1):
+        if ".".join(parts[:k]) in LAYERS:
+            return ".".join(parts[:k])
+    return None
+
+
+def test_modules_import_only_modules_below_them():
+    offenders = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE).with_suffix("")
+        layer = ".".join(rel.parts)
+        if layer == "__init__":
+            continue
+        layer = layer.removesuffix(".__init__")
+        assert layer in LAYERS, f"{layer} is not in LAYERS"
+        mine = LAYERS.index(layer)
+        bad = sorted(
+            {own for m in imported_modules(path) if (own := _own(m)) and own != layer
+             and LAYERS.index(own) > mine and not layer.startswith(own + ".")}
+        )  # fmt: skip
+        if bad:
+            offenders[layer] = bad
+    assert offenders == {}
+
+
+def test_no_private_names_are_imported_across_modules():
+    """``from .module import _name`` between package modules is not allowed (private names
+    stay in their module; private modules themselves, ``from . import _metrics``, are)."""
+    offenders = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level and node.module:
+                offenders += [f"{path.name}: {a.name}" for a in node.names
+                              if a.name.startswith("_") and a.name != "__version__"]  # fmt: skip
+    assert offenders == []

@@ -44,16 +44,32 @@ def test_motion_velocity_is_the_time_derivative_of_the_pose():
     np.testing.assert_array_equal(v, 0.0)
 
 
-def test_moving_boundaries_off_keeps_them_fixed_and_on_moves_the_grain():
+def test_box_interior_is_what_box_polygons_enclose():
+    interior = jb._boundaries.box_interior(1.0, 0.5, x0=0.2, y0=-0.1)
+    assert interior == pytest.approx((0.2, -0.1, 1.2, 0.4))
+    walls = shapely.union_all(
+        [shapely.Polygon(p) for p in jb.box_polygons(1.0, 0.5, 0.1, 0.2, -0.1)]
+    )
+    inner = shapely.box(*interior)
+    assert walls.intersection(inner).area == pytest.approx(0.0, abs=1e-12)
+    assert walls.buffer(1e-9).intersection(inner).area > 0  # the walls touch it
+    with pytest.raises(ValueError, match="width"):
+        jb._boundaries.box_interior(-1.0, 0.5)
+
+
+def test_fixed_boundaries_stay_fixed_and_a_motion_moves_the_grain():
     sq = np.array([[0, 0], [0.04, 0], [0.04, 0.04], [0, 0.04]]) + [0.08, 0.0]
     boxes = jb.box_polygons(0.2, 0.2, 0.02)
-    scene, q0 = jb.make_scene([sq], boxes, params=jb.Params(g=0.0))
-    amp = jnp.zeros((3, 3)).at[0, 1].set(0.002)
-    motion = jb.Motion(scene.motion.pose0, amplitude=amp, frequency=jnp.full(3, 30.0))
-    scene = jb.make_scene([sq], boxes, params=jb.Params(g=0.0), motion=motion)[0]
-    state = jb.initial_state(scene, q0)
-    off = jb.solve(scene, state, 300, 1e-4)
-    on = jb.solve(scene.with_config(moving_boundaries=True), state, 300, 1e-4)
+    fixed, q0 = jb.make_scene([sq], boxes, params=jb.Params(g=0.0))
+    assert fixed.config.moving_boundaries is False  # zero amplitude: decided off
+    moving = fixed.with_motion(amplitude=[0.0, 0.002, 0.0], frequency=30.0)
+    assert moving.config.moving_boundaries is True  # the scene decides from its motion
+    state = jb.initial_state(fixed, q0)
+    off = jb.solve(fixed, state, 300 * 1e-4, 1e-4)
+    on = jb.solve(moving, state, 300 * 1e-4, 1e-4)
     np.testing.assert_allclose(off.final.q, q0, atol=1e-12)  # no gravity, nothing moves
     assert float(on.final.v[0, 1]) > 0.05  # the rising base kicked the grain upward
-
+    with pytest.raises(ValueError, match="moving_boundaries"):  # it would be ignored
+        jb.make_scene(
+            [sq], boxes, config=jb.PhysicsConfig(moving_boundaries=False), motion=moving.motion
+        )

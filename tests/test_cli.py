@@ -217,7 +217,7 @@ def _tiny_step() -> float:
     from jaxballast.scenes import FillSpec, fill_scene
 
     scene, _, _ = fill_scene(FillSpec(n_grains=4, seed=0))
-    return float(jb.stable_step(scene.params, scene.shapes, scene.n_grains))
+    return float(jb.stable_step(scene))
 
 
 def test_t_max_below_one_step(tmp_path, capsys, no_run):

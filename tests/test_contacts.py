@@ -8,8 +8,17 @@ import jaxballast as jb
 from jaxballast._contacts import _nonzero
 
 
-@pytest.mark.parametrize("n, density, size", [(1, 1.0, 1), (37, 0.3, 8), (1000, 0.05, 80),
-                                              (1000, 0.05, 20), (4099, 0.5, 3000), (64, 0.0, 5)])
+@pytest.mark.parametrize(
+    "n, density, size",
+    [
+        (1, 1.0, 1),
+        (37, 0.3, 8),
+        (1000, 0.05, 80),
+        (1000, 0.05, 20),
+        (4099, 0.5, 3000),
+        (64, 0.0, 5),
+    ],
+)
 def test_packed_nonzero_equals_jnp_nonzero(n, density, size):
     rng = np.random.default_rng(n + size)
     flags = jnp.asarray(rng.random(n) < density)
@@ -32,3 +41,61 @@ def test_capacity_grows_only_what_overflowed():
 def test_capacity_rejects_non_positive_sizes(field):
     with pytest.raises(ValueError, match=field):
         jb.Capacity(**{field: 0})
+
+
+# --------------------------------------------------------------------------------------------
+# detect -> evaluate -> commit
+
+
+def _stack():
+    """A square resting 1 mm deep on another, the lower one on the floor of a box."""
+    from helpers import square
+
+    grains = [square(0.1, 0.0249, 0.05), square(0.1, 0.0739, 0.05)]
+    scene, q0 = jb.make_scene(grains, jb.box_polygons(0.2, 0.2, 0.02), allow_overlap=True)
+    return scene, jb.initial_state(scene, q0)
+
+
+def test_detect_evaluate_commit_compose_to_update_contacts():
+    from jaxballast._contacts import commit, detect, evaluate, update_contacts
+    from jaxballast._dynamics import all_bodies
+
+    import equinox as eqx
+
+    detect, evaluate, commit = map(eqx.filter_jit, (detect, evaluate, commit))
+    update_contacts = eqx.filter_jit(update_contacts)
+    scene, state = _stack()
+    q_all, v_all = all_bodies(scene, state.t, state.q, state.v)
+    h = jnp.asarray(1e-4)
+    found, cs = detect(scene, q_all, state.contacts)
+    assert isinstance(found, jb.ContactList) and int(jnp.sum(found.mask)) >= 4
+    # a contact list is sorted by slot, so the contacts of one pair are adjacent
+    slots = np.asarray(found.slot)[np.asarray(found.mask)]
+    assert np.all(np.diff(slots) > 0)
+    cf = evaluate(scene, found, q_all, v_all, h)
+    committed = commit(cs, found, cf)
+    cf2, cs2 = update_contacts(scene, q_all, v_all, state.contacts, h)
+    np.testing.assert_array_equal(np.asarray(cf.force), np.asarray(cf2.force))
+    np.testing.assert_array_equal(np.asarray(committed.xi), np.asarray(cs2.xi))
+    np.testing.assert_array_equal(np.asarray(committed.edge), np.asarray(cs2.edge))
+    # commit writes the history of exactly the acting contacts
+    assert int(jnp.sum(committed.edge >= 0)) == int(jnp.sum(cf.mask))
+    # a second detect picks the committed stick history back up for the same contacts
+    again, _ = detect(scene, q_all, committed)
+    np.testing.assert_array_equal(np.asarray(again.xi), np.asarray(cf.xi))
+
+
+def test_gravity_is_applied_once_and_reactions_balance_the_loads():
+    from jaxballast._dynamics import fresh_loads, mass_matrix
+
+    scene, state = _stack()
+    off = scene.with_config(gravity=False)
+    h = jnp.zeros(())
+    with_g = fresh_loads(scene, state.t, state.q, state.v, state.contacts, h)[0]
+    without = fresh_loads(off, state.t, state.q, state.v, state.contacts, h)[0]
+    m = mass_matrix(scene)
+    np.testing.assert_allclose(np.asarray(with_g - without)[:, 1], -np.asarray(m[:, 0]) * 9.81)
+    np.testing.assert_allclose(np.asarray(m[:, 2]), np.asarray(scene.shapes.inertia[:2]))
+    load, _, reactions, _, _ = fresh_loads(off, state.t, state.q, state.v, state.contacts, h)
+    total = jnp.sum(load[:, :2], 0) + jnp.sum(reactions[:, :2], 0)  # Newton's third law
+    np.testing.assert_allclose(np.asarray(total), 0.0, atol=1e-9 * float(jnp.abs(load).max()))

@@ -1,4 +1,4 @@
-"""Simulate only what the scene needs (numerics.md §5): an effect switched off in the static
+"""Simulate only what the scene needs: an effect switched off in the static
 :class:`PhysicsConfig` is never traced, and "on with a zero coefficient" gives the "off"
 trajectory to round-off. float64 (conftest).
 
@@ -18,7 +18,7 @@ import pytest
 from jax.extend import core as jcore
 
 import jaxballast as jb
-from jaxballast._dynamics import Kin
+from jaxballast import Kin, _simulate
 
 DT = 5e-5  # s
 EFFECTS = ("friction", "damping", "gravity", "moving_boundaries")
@@ -59,10 +59,20 @@ def _step(scene, t, y, cs):
 step = eqx.filter_jit(_step)
 
 
-def step_jaxpr(**config) -> jcore.Jaxpr:
+def step_jaxpr(solver="explicit", **config) -> jcore.Jaxpr:
+    """The jaxpr of one step of `solver` (``"explicit"``, ``"park"``) or of the reference
+    solve's vector field (``"reference"``) for the configuration ``config``."""
     scene, state = scene_and_state()
+    scene = scene.with_config(**config)
     y = Kin(state.q, state.v, jnp.zeros((), state.q.dtype))
-    closed = eqx.filter_make_jaxpr(_step)(scene.with_config(**config), state.t, y, state.contacts)
+    if solver == "explicit":
+        closed = eqx.filter_make_jaxpr(_step)(scene, state.t, y, state.contacts)
+    elif solver == "park":
+        park = jb.park_state(scene, state, DT).contacts
+        step = lambda sc, t, y, st: jb.Park().step(None, t, t + DT, y, sc, st, False)[0]
+        closed = eqx.filter_make_jaxpr(step)(scene, state.t, y, park)
+    else:
+        closed = eqx.filter_make_jaxpr(_simulate.vector_field)(state.t, y, scene)
     return closed[0].jaxpr
 
 
@@ -114,7 +124,7 @@ def test_scopes_present_exactly_for_effects_that_are_on(name):
         "friction": config.friction != "none",
         "damping": config.damping,
         "gravity": config.gravity,
-        "moving_boundaries": config.moving_boundaries,
+        "moving_boundaries": bool(config.moving_boundaries),
     }
     _, _, scopes, _ = census_of(name)
     for effect in EFFECTS:
@@ -147,9 +157,25 @@ def test_friction_off_has_no_friction_operations():
     assert prims_on.count("abs") > prims_off.count("abs")
 
 
+@pytest.mark.parametrize("solver", ["park", "reference"])
+@pytest.mark.parametrize("name", ["all_off", "default", "moving_boundaries", "regularized"])
+def test_every_solver_traces_exactly_the_effects_that_are_on(solver, name):
+    """The same rule for the implicit step and the reference ODE as for the explicit step."""
+    config = jb.PhysicsConfig(**config_of(name))
+    on = {
+        "friction": config.friction != "none",
+        "damping": config.damping,
+        "gravity": config.gravity,
+        "moving_boundaries": bool(config.moving_boundaries),
+    }
+    _, _, scopes, _ = census(step_jaxpr(solver, **config_of(name)))
+    for effect in EFFECTS:
+        assert (effect in scopes) == on[effect], (solver, name, effect, sorted(scopes))
+
+
 def test_friction_off_is_not_traced_in_a_whole_solve():
     scene, state = scene_and_state()
-    solve = lambda sc, st: jb.solve(sc, st, 10, DT)
+    solve = lambda sc, st: jb.solve(sc, st, 10 * DT, DT)
     scopes = lambda sc: census(eqx.filter_make_jaxpr(solve)(sc, state)[0].jaxpr)[2]
     assert "friction" not in scopes(scene.with_config(friction="none"))
     assert "friction" in scopes(scene)

@@ -1,6 +1,6 @@
-"""Unit tests of the contact laws in ``jaxballast._forces`` (numerics.md §2), in float64.
+"""Unit tests of the contact laws in ``jaxballast._forces``, in float64.
 
-Conventions checked (numerics.md §2.1): vertex x of A behind edge k of B, ``n`` B's outward
+Conventions checked: vertex x of A behind edge k of B, ``n`` B's outward
 normal, ``t = e_k``; ``lambda = max(0, c Delta + mu dDelta/dt)`` with ``c = m* k_c^2`` and
 ``mu = 2 beta sqrt(c m*)``; stick ``F* = -(k_t (xi + v_t h) + d_t v_t)`` capped at
 ``f lambda``, ``k_t = kappa_t c``, ``d_t = 2 beta sqrt(k_t m*)``.
@@ -17,6 +17,7 @@ from jax.test_util import check_grads  # noqa: E402
 
 import jaxballast as jb  # noqa: E402
 from jaxballast._forces import (  # noqa: E402
+    ContactList,
     body_loads,
     contact_forces,
     contact_kinematics,
@@ -272,15 +273,18 @@ def test_body_loads_gradients_and_balance():
     check_grads w.r.t. all poses (order 1, fwd and rev; order 2 is checked per contact above)."""
     a = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 0.1], [0.0, 0.1]])
     b = np.array([[0.05, 0.098], [0.12, 0.15], [0.04, 0.2], [0.0, 0.14]])  # one vertex 2 mm in
-    scene, q0 = jb.make_scene([a, b], [], params=PARAMS, config=cfg(friction="regularized"))
+    scene, q0 = jb.make_scene(
+        [a, b], [], params=PARAMS, config=cfg(friction="regularized"), allow_overlap=True
+    )
     v = jnp.array([[0.02, 0.01, 0.5], [-0.03, -0.05, -0.4]])
     body_a, body_b = jnp.array([1]), jnp.array([0])
     vertex, edge = jnp.array([0]), jnp.array([2])  # b's vertex 0 behind a's top edge (2)
     mask, xi, h = jnp.array([True]), jnp.zeros(1), jnp.asarray(H)
 
     def loads(q):
-        cf = contact_forces(scene.shapes, scene.params, scene.config, q, v, body_a, body_b,
-                            vertex, edge, mask, xi, h)  # fmt: skip
+        contacts = ContactList(body_a, body_b, vertex, edge, mask, xi, jnp.zeros(1, int),
+                               jnp.zeros(1, int))  # fmt: skip
+        cf = contact_forces(scene.shapes, scene.params, scene.config, q, v, contacts, h)
         return body_loads(2, q, cf), cf
 
     load, cf = loads(q0)
@@ -303,7 +307,7 @@ def _pile(config):
     quad = np.array([[0.0, 0.0], [0.09, -0.012], [0.105, 0.075], [-0.01, 0.068]])
     grains = [quad + [0.0, 0.001], quad @ _rot(0.3).T + [0.03, 0.09], quad + [-0.04, 0.2]]
     base = np.array([[-0.5, -0.1], [0.5, -0.1], [0.5, 0.0], [-0.5, 0.0]])
-    scene, q0 = jb.make_scene(grains, [base], config=config)
+    scene, q0 = jb.make_scene(grains, [base], config=config, allow_overlap=True)
     v0 = jnp.array([[0.0, -0.5, 2.0], [0.1, -0.8, -3.0], [-0.2, -1.0, 1.0]])
     return scene, jb.initial_state(scene, q0, v0)
 
@@ -311,7 +315,7 @@ def _pile(config):
 @pytest.fixture(scope="module")
 def pile_runs():
     """800 steps of 2e-5 s: friction "none", and "stick_slip" with f = 0 and f = 0.6."""
-    run = lambda scene, state: jb.solve(scene, state, 800, 2e-5, n_saves=40)
+    run = lambda scene, state: jb.solve(scene, state, 800 * 2e-5, 2e-5, n_saves=40)
     none = run(*_pile(cfg(friction="none")))
     scene, state = _pile(cfg(friction="stick_slip"))
     batch = jax.tree.map(lambda *a: jnp.stack(a), scene.with_params(friction=0.0),

@@ -29,13 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import shapely
-from helpers import random_convex_polygon, random_nonconvex_polygon
+from helpers import random_convex_polygon, random_nonconvex_polygon, square_on
 
 import jaxballast as jb
-from jaxballast._dynamics import Kin, Status, kinetic_energy, loads
+from jaxballast import Kin, Park, Status
+from jaxballast._dynamics import fresh_loads, kinetic_energy
 from jaxballast._forces import friction_force
 from jaxballast._narrowphase import pair_hits, to_world
-from jaxballast.integrators._park import Park
 
 N_GRAINS = 4  # every small scene: four grains, three boundaries, 12 vertices
 V_CAP = 12
@@ -62,7 +62,7 @@ def _box_scene(polys, boundaries, density=2600.0, config=CONFIG, motion=None, **
     small scene has the same static configuration, so one program per solver serves all)."""
     return jb.make_scene(
         polys, boundaries, density=density, max_vertices=V_CAP, params=jb.Params(**params),
-        config=config, motion=motion,
+        config=config, motion=motion, allow_overlap=True,
     )  # fmt: skip
 
 
@@ -74,8 +74,7 @@ def _rect(x0, y0, x1, y1):
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float)
 
 
-def _square(x, y_bottom, width):
-    return _rect(x - 0.5 * width, y_bottom, x + 0.5 * width, y_bottom + width)
+_square = square_on
 
 
 def _run(solver, scene, q, v, n, dt):
@@ -526,7 +525,7 @@ def test_vertex_exactly_on_an_edge_is_consistent_and_differentiable():
     assert np.all(bottom == bottom[:, :1]), active[:, 0]  # both bottom vertices alike
     state = jb.initial_state(scene, q0)
     cs = state.contacts
-    load = lambda q: loads(scene, 0.0, q, jnp.zeros_like(q), cs, jnp.asarray(1e-4))[0]
+    load = lambda q: fresh_loads(scene, 0.0, q, jnp.zeros_like(q), cs, jnp.asarray(1e-4))[0]
     f0 = np.asarray(eqx.filter_jit(load)(q0))
     jac = np.asarray(eqx.filter_jit(jax.jacfwd(load))(q0))
     assert np.all(np.isfinite(f0)) and np.all(np.isfinite(jac))

@@ -18,7 +18,7 @@ def moved():
     """A tiny fill scene after 50 steps (grains falling, a live contact state) and its dt."""
     scene, state, _ = fill_scene(FillSpec(n_grains=4, seed=0))
     dt = float(jb.stable_step(scene.params, scene.shapes, scene.n_grains))
-    state = jb.solve(scene, state, N_STEPS, dt).final
+    state = jb.solve(scene, state, N_STEPS * dt, dt).final
     return scene, state, dt
 
 
@@ -54,8 +54,8 @@ def test_loaded_run_continues_identically(tmp_path, moved):
     scene, state, dt = moved
     _io.save(tmp_path / "s.npz", scene, state)
     scene2, state2 = _io.load(tmp_path / "s.npz")
-    a = jb.solve(scene, state, N_STEPS, dt).final
-    b = jb.solve(scene2, state2, N_STEPS, dt).final
+    a = jb.solve(scene, state, N_STEPS * dt, dt).final
+    b = jb.solve(scene2, state2, N_STEPS * dt, dt).final
     _assert_bit_equal(a, b)
     assert float(a.t) > float(state.t)  # it really moved on
 

@@ -1,4 +1,4 @@
-"""Sensitivity-zone narrow phase (numerics.md §3): seeded random pairs against shapely, and the
+"""Sensitivity-zone narrow phase: seeded random pairs against shapely, and the
 edge cases of §3.4, in float64.
 
 Oracles: shapely's point-in-polygon (``contains_xy``) and distance from a vertex to the other
@@ -150,7 +150,7 @@ def _segment_distances(x, poly):
 def _oracle(x, poly):
     """Per point: strictly inside (shapely), distance to the boundary (shapely), distances to
     every edge (numpy), nearest edge, and whether the nearest boundary point is a reflex vertex
-    (the fan that numerics §3.1 assigns to the vertex, not to an edge)."""
+    (the fan between the two edge normals belongs to the vertex, not to an edge)."""
     shp = to_shapely(poly)
     inside = shapely.contains_xy(shp, x[:, 0], x[:, 1])
     dist = shapely.distance(shp.exterior, shapely.points(x))
@@ -262,7 +262,7 @@ def test_rigid_motion_invariance(angle, shift):
 
 
 def test_zone_equals_convex_mode_on_convex_pairs():
-    """numerics §3.5: on convex pairs, wherever the convex mode finds Delta < delta/2, the zone
+    """On convex pairs, wherever the convex mode finds Delta < delta/2, the zone
     mode finds the same edge and depth; the zone mode finds nothing the convex mode does not."""
     batch = _shallow_batch()
     zone, conv = batch.hits(ZONE), batch.hits(CONVEX)
@@ -371,7 +371,7 @@ def test_vertex_near_a_reflex_vertex(tip, direction, edge):
 
 @pytest.mark.parametrize("tip", [(0.0365, 0.038), (0.038, 0.0365)])
 def test_vertex_in_the_fan_of_a_reflex_vertex(tip):
-    """Documented limitation (numerics §3.1: the fan between the two perpendiculars belongs to
+    """Documented limitation (the fan between the two perpendiculars belongs to
     the vertex): a tip inside B whose nearest boundary point is B's reflex vertex is in no zone,
     so it is flagged deep and gets no force. The contact is still caught by the reverse pass:
     B's reflex vertex is inside A, near A's tip, at shapely's distance. (The two tips, on
@@ -391,7 +391,7 @@ def test_vertex_in_the_fan_of_a_reflex_vertex(tip):
 
 
 def test_vertex_exactly_on_an_edge_gives_zero_force():
-    """numerics §3.4: a vertex exactly on B's edge has Delta = 0, so with damping off the normal
+    """A vertex exactly on B's edge has Delta = 0, so with damping off the normal
     force is exactly 0 whatever dDelta/dt; just inside, Delta = c * depth (continuous)."""
     b = _square(H)
     m_star = jnp.asarray(1.0)
@@ -454,7 +454,7 @@ def test_vertex_in_the_zones_of_two_bodies():
     ids=["offset", "narrower", "wider"],
 )
 def test_parallel_faces(half, centre_x, count):
-    """numerics §3.4 (documented): face-to-face overlap s gives only vertex contacts: offset
+    """Documented: face-to-face overlap s gives only vertex contacts: offset
     equal squares 1 + 1 (a corner of each in the other), a narrower top square 2 + 0, a wider
     one 0 + 2. All at Delta = s behind the facing edge (B's top 2, A's bottom 0), so the face
     stiffness depends on how many corners overlap."""
@@ -506,7 +506,7 @@ def test_deeper_than_the_zone_is_flagged():
 
 
 def test_entry_test_drops_a_vertex_that_did_not_enter_through_its_zone():
-    """numerics §3.1, Fig. 5: a tip pointing left (it came in through B's right edge) that now
+    """A tip pointing left (it came in through B's right edge) that now
     sits in the zone of B's top edge. The zone test alone reports it behind the top edge; the
     entry test drops it. Control: the same tip pointing down is kept by both."""
     s = 2.0**-8
@@ -548,7 +548,7 @@ def test_entry_test_needs_the_crossing_within_the_edge(side):
     ids=["repeated", "near-repeated", "closed-ring"],
 )
 def test_degenerate_edges_are_rejected(vertices):
-    """numerics §3.4: edges must have l_k > eps; a repeated point is refused at construction."""
+    """Edges must have l_k > eps; a repeated point is refused at construction."""
     with pytest.raises(ValueError, match="repeated point"):
         validate_polygon(np.asarray(vertices, float))
     with pytest.raises(ValueError, match="repeated point"):

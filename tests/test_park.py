@@ -11,21 +11,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_convex_polygon
+from helpers import random_convex_polygon, square_on
 
 import jaxballast as jb
-from jaxballast._dynamics import Kin, Status, all_bodies, kinetic_energy
-from jaxballast.integrators._park import (
-    NEWTON,
-    Park,
-    ParkState,
-    _history,
-    freeze_contacts,
-    park_residual,
-    park_solve,
-    park_state,
-    resample_history,
-)
+from jaxballast import Kin, Park, ParkState, Status, park_solve, park_state
+from jaxballast._contacts import detect
+from jaxballast._dynamics import all_bodies, kinetic_energy
+from jaxballast.integrators._park import NEWTON, _history, park_residual, resample_history
 
 WIDTH = 0.2  # inner width of the box (m)
 N_SAVE = 256  # poses kept by the runner
@@ -35,14 +27,13 @@ TOLS = (1e-3, 1e-4, 1e-5, 1e-6)  # relative tolerances of the adaptive test
 def _scene(polys, **params):
     """Three grains in an open box; every scene has the same static structure."""
     box = jb.box_polygons(WIDTH, 0.2, 0.02)
-    scene, q0 = jb.make_scene(polys, box, max_vertices=8, params=jb.Params(**params))
+    scene, q0 = jb.make_scene(
+        polys, box, max_vertices=8, params=jb.Params(**params), allow_overlap=True
+    )
     return scene, q0
 
 
-def _square(x, y_bottom, width):
-    w = 0.5 * width
-    return np.array([[x - w, y_bottom], [x + w, y_bottom], [x + w, y_bottom + width],
-                     [x - w, y_bottom + width]])  # fmt: skip
+_square = square_on
 
 
 def _random_grains(seed=3):
@@ -93,11 +84,11 @@ def _one_step(solver, scene, y: Kin, state: ParkState, t0, dt):
 @eqx.filter_jit
 def _one_step_jit(solver, scene, y: Kin, state: ParkState, t0, dt):
     y1, _, _, state1, _ = solver.step(None, t0, t0 + dt, y, scene, state, False)
-    hist = _history(y.q, y.v, state, dt)
+    hist = _history(y.q, y.v, state, dt, "park", solver.depth_mask)
     q_all, _ = all_bodies(scene, t0 + dt, hist.q_pred, y.v)
-    fc, _ = freeze_contacts(scene, q_all, state.contacts, solver.depth_mask)
-    r, _ = park_residual(scene, fc, t0 + dt, y1.q, hist)
-    r_pred, _ = park_residual(scene, fc, t0 + dt, hist.q_pred, hist)
+    fc, _ = detect(scene, q_all, state.contacts)
+    r = park_residual(scene, fc, t0 + dt, y1.q, hist)[0]
+    r_pred = park_residual(scene, fc, t0 + dt, hist.q_pred, hist)[0]
     return y1, state1, r, r_pred
 
 
@@ -274,22 +265,27 @@ def test_taylor_history_of_a_falling_grain():
 
 def test_runs_through_solve_and_park_solve():
     """``jb.solve`` (from a plain state or a Park state) and :func:`park_solve` take the same
-    steps as the runner, and hand back a plain contact state."""
+    steps as the runner, and hand back the Park state (history included), whose plain
+    contact state is ``final.contact_state``; a continued run goes on exactly."""
     scene, q0 = _scene(_random_grains())
     state = jb.initial_state(scene, q0)
     n, dt = 40, 1e-4
     sol, park = park_solve(scene, state, n, dt, n_saves=4)
     y, ref, _, _, _ = _run(Park(), scene, q0, jnp.zeros_like(q0), n, dt)
     np.testing.assert_allclose(sol.final.q, y.q, rtol=0, atol=1e-12)  # times round apart
-    assert isinstance(sol.final.contacts, jb.ContactState) and int(sol.steps) == n
+    assert isinstance(sol.final.contacts, jb.ParkState) and int(sol.steps) == n
+    assert isinstance(sol.final.contact_state, jb.ContactState)
     assert int(park.total_iters) == int(ref.total_iters) and sol.q.shape == (4, 3, 3)
 
-    via_solve = jb.solve(scene, park_state(scene, state, dt), n, dt, solver=Park())
+    via_solve = jb.solve(scene, park_state(scene, state, dt), n * dt, dt, solver=Park())
     np.testing.assert_allclose(via_solve.final.q, sol.final.q, rtol=0, atol=1e-15)
-    assert isinstance(via_solve.final.contacts, jb.ContactState)
-    plain = jb.solve(scene, state, n, dt, solver=Park())
+    assert isinstance(via_solve.final.contacts, jb.ParkState)
+    plain = jb.solve(scene, state, n * dt, dt, solver=Park())
     np.testing.assert_allclose(plain.final.q, sol.final.q, rtol=0, atol=1e-15)
-    assert isinstance(plain.final.contacts, jb.ContactState)
+    assert isinstance(plain.final.contacts, jb.ParkState)
+    half = jb.solve(scene, state, (n // 2) * dt, dt, solver=Park(), max_steps=64)
+    rest = jb.solve(scene, half.final, (n - n // 2) * dt, dt, solver=Park(), max_steps=64)
+    np.testing.assert_allclose(rest.final.q, plain.final.q, rtol=0, atol=1e-13)
 
 
 def test_options_are_checked():
@@ -376,8 +372,9 @@ def test_adaptive_park_runs_and_converges_with_tolerance():
         finals.append(np.asarray(sol.final.q))
         if tol == TOLS[1]:  # jb.solve takes the same controller and steps
             via = jb.solve(
-                scene, state, n, dt0, solver=solver, stepsize_controller=ctrl, max_steps=8000
-            )
+                scene, state, n * dt0, dt0, solver=solver, stepsize_controller=ctrl,
+                max_steps=8000,
+            )  # fmt: skip
             assert int(via.steps) == int(sol.steps)
             np.testing.assert_allclose(via.final.q, sol.final.q, rtol=0, atol=1e-12)
     errors = [float(np.max(np.abs(q - finals[-1]))) for q in finals[:-1]]

@@ -1,15 +1,14 @@
 """Gradients through a full implicit (Park) run: forward mode (``jax.jvp`` with
 ``diffrax.ForwardMode``, Newton in a ``lax.while_loop``) and reverse mode (``jax.vjp`` with
 ``diffrax.RecursiveCheckpointAdjoint(checkpoints)``, ``Park(unroll=True)``: the Newton
-iteration is a fixed-count ``lax.scan``), against central finite differences (numerics.md
-§4 "Validation").
+iteration is a fixed-count ``lax.scan``), against central finite differences.
 
 The run: three grains start 1 mm above the base of a box that vibrates vertically
 (``A sin 2 pi nu t``, Gamma = A (2 pi nu)^2 / g = 8), falling at ``v0``; 300 steps of
 0.1 ms (h k_c = 0.2): they land (about 10 ms), bounce and rock on the base through 3 cycles
 of 100 Hz. Parameters ``theta = (v0, k_c, beta, nu, A)`` (m/s, rad/s, 1, Hz, m); outputs:
 the final poses (9) and the mean centroid height over the last two cycles (saved at every
-step), the objective numerics.md §4 recommends.
+step): an average over cycles is smoother than a single final state.
 
 Newton tolerances are tight (atol 1e-13 m, rtol 0, kappa 0.01; max_iters 40, never reached):
 the Newton error of each step is then near round-off. Both AD and FD differentiate the map
@@ -36,7 +35,7 @@ import pytest
 from helpers import random_convex_polygon
 
 import jaxballast as jb
-from jaxballast.integrators._park import Park, park_solve
+from jaxballast import Park, park_solve
 
 N_STEPS, DT = 300, 1e-4  # 30 ms
 THETA = np.array([0.05, 2000.0, 0.9, 100.0, 2e-4])  # v0, k_c, beta, nu, A
@@ -97,7 +96,7 @@ def _run(theta, solver, adjoint):
     )
     aux = dict(
         iters=park.total_iters, failed=park.failed, status=sol.status,
-        edge=sol.final.contacts.edge,
+        edge=sol.final.contact_state.edge,
     )  # fmt: skip
     return _outputs(sol), aux
 

@@ -1,4 +1,4 @@
-"""Physics of whole runs against analytic results (numerics.md §2), in float64.
+"""Physics of whole runs against analytic results, in float64.
 
 Each scene is a few grains on a kinematic base or incline, run with ``jb.solve`` at a fixed
 step well below ``jb.stable_step``. Runs that share a :class:`PhysicsConfig` and table shapes
@@ -70,7 +70,7 @@ def solve_batch(scenes, q0s, v0s, n_steps, dt, n_saves=0, contacts=False):
     program, so they cost no compilation of their own)."""
 
     def one(scene, q0, v0):
-        sol = jb.solve(scene, jb.initial_state(scene, q0, v0), n_steps, dt, n_saves=n_saves)
+        sol = jb.solve(scene, jb.initial_state(scene, q0, v0), n_steps * dt, dt, n_saves=n_saves)
         if not contacts:
             return sol
         return sol, jb.contacts_of(scene, sol.final), jb.boundary_reactions(scene, sol.final)
@@ -122,8 +122,8 @@ def e_unclipped(zeta):
     return np.exp(-np.pi * zeta / np.sqrt(1 - zeta**2))
 
 
-def test_closed_forms_match_the_numerics_table():
-    """numerics.md §2.3 tabulates e(beta) for one contact; our closed forms agree to 3 digits."""
+def test_closed_forms_match_the_tabulated_restitution():
+    """The closed forms of the restitution e(beta) of one contact, checked to 3 digits."""
     clipped = [e_clipped(b) for b in (0.1, 0.3, 0.5, 0.7, 0.9, 1.2)]
     np.testing.assert_allclose(clipped, [0.744, 0.451, 0.298, 0.210, 0.155, 0.105], atol=6e-4)
     unclipped = [e_unclipped(b) for b in (0.1, 0.3, 0.5, 0.7, 0.9)]

@@ -12,9 +12,10 @@ import diffrax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import square_on
 
 import jaxballast as jb
-from jaxballast._dynamics import Status
+from jaxballast import Status
 
 SIDE, K_C, G = 0.04, 2000.0, 9.81  # square side (m), contact frequency (rad/s), gravity
 N_SAVES = 8
@@ -23,9 +24,7 @@ TSIT5 = diffrax.Tsit5()
 
 
 def _square(x, y_bottom):
-    h = 0.5 * SIDE
-    return np.array([[x - h, y_bottom], [x + h, y_bottom], [x + h, y_bottom + SIDE],
-                     [x - h, y_bottom + SIDE]])  # fmt: skip
+    return square_on(x, y_bottom, SIDE)
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +34,9 @@ def resting():
     box = jb.box_polygons(0.2, 0.2, 0.02)
     squares = [_square(x, 0.0) for x in (0.04, 0.1, 0.16)]
     config = jb.PhysicsConfig(friction="regularized")
-    scene, q0 = jb.make_scene(squares, box, config=config, params=jb.Params(k_c=K_C, g=G))
+    scene, q0 = jb.make_scene(
+        squares, box, config=config, params=jb.Params(k_c=K_C, g=G), allow_overlap=True
+    )
     return scene, jb.initial_state(scene, q0)
 
 

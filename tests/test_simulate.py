@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import jaxballast as jb
-from jaxballast import _simulate
-from jaxballast._dynamics import Status, kinetic_energy
+from jaxballast import Status, _simulate
+from jaxballast._dynamics import kinetic_energy
 
 DT = 5e-5  # s; stable_step proposes ~1.2e-4 s for these grains at k_c = 2000 rad/s
 N1 = 200  # steps of a short run (10 ms)
@@ -39,7 +39,9 @@ def rect(cx, cy, w=SIDE, h=SIDE, phi=0.0):
 
 def scene_of(polygons, capacity=CAP, **params):
     """Scene of six grains in ``BOX`` and its initial poses ``(6, 3)``."""
-    return jb.make_scene(polygons, BOX, capacity=capacity, params=jb.Params(**params))
+    return jb.make_scene(
+        polygons, BOX, capacity=capacity, params=jb.Params(**params), allow_overlap=True
+    )
 
 
 def pile(seed):
@@ -70,8 +72,9 @@ def run(scene, state, n_steps, *, n_saves=0, settle=None):
     """``jb.solve`` called exactly as ``jb.simulate`` calls it (one compile cache entry)."""
     dt = jnp.asarray(DT, state.q.dtype)
     return jb.solve(
-        scene, state, n_steps, dt, n_saves=n_saves, settle=settle, solver=None, progress=False
-    )
+        scene, state, n_steps * dt, dt, n_saves=n_saves, settle=settle, solver=None,
+        progress=False, max_steps=_simulate._bucket(n_steps + 1),
+    )  # fmt: skip
 
 
 def chain(scene, state, times):
@@ -102,7 +105,7 @@ def test_vmap_over_scenes_matches_runs_one_by_one():
         scene, q0 = scene_of(pile(seed), beta=beta, friction=f)
         scenes.append(scene)
         states.append(jb.initial_state(scene, q0))
-    batched = jax.vmap(lambda sc, st: jb.solve(sc, st, N1, DT))(stack(scenes), stack(states))
+    batched = jax.vmap(lambda sc, st: jb.solve(sc, st, N1 * DT, DT))(stack(scenes), stack(states))
     assert batched.final.q.shape == (3, 6, 3)
     for k in range(3):
         one = run(scenes[k], states[k], N1)
@@ -138,7 +141,8 @@ def _height(scene, q0, theta, adjoint=None, n_saves=0):
     state = jb.initial_state(scene, q0.at[0, 1].set(theta[0]))
     if adjoint is None:
         return run(scene, state, N, n_saves=n_saves)
-    return jb.solve(scene, state, N, jnp.asarray(DT, q0.dtype), adjoint=adjoint)
+    dt = jnp.asarray(DT, q0.dtype)
+    return jb.solve(scene, state, N * dt, dt, adjoint=adjoint, max_steps=_simulate._bucket(N + 1))
 
 
 @eqx.filter_jit
@@ -271,7 +275,7 @@ def no_solve(monkeypatch):
         raise AssertionError("simulate started work before checking its arguments")
 
     with monkeypatch.context() as m:
-        m.setattr(_simulate, "solve", boom)
+        m.setattr(_simulate, "_solve", boom)
         yield
 
 
@@ -283,12 +287,12 @@ def test_huge_step_raises_naming_the_stable_step(monkeypatch):
 
 
 def test_step_check_is_for_the_explicit_solver_only(monkeypatch):
-    """An implicit (or any other) solver may take steps above ``2 / k_c``: simulate goes on
-    to the solve (here replaced by one that fails)."""
+    """An implicit solver may take steps above the stable explicit step: simulate goes on to
+    the solve (here replaced by one that fails)."""
     scene, q0 = scene_of(pile(5))
     state = jb.initial_state(scene, q0)
     with no_solve(monkeypatch), pytest.raises(AssertionError, match="started work"):
-        jb.simulate(scene, state, 0.5, 5e-3, solver=diffrax.Euler())
+        jb.simulate(scene, state, 0.5, 5e-3, solver=jb.Park())
 
 
 @pytest.mark.parametrize(
@@ -309,9 +313,9 @@ def test_simulate_rejects_bad_arguments_before_work(monkeypatch, kwargs, match):
 
 
 def test_bad_configuration_raises_clear_errors():
-    with pytest.raises(ValueError, match=r"Params\.k_c must be in \(0\.0, inf\] rad/s"):
+    with pytest.raises(ValueError, match=r"Params\.k_c must be finite and in \(0, inf\) rad/s"):
         jb.Params(k_c=-1)
-    with pytest.raises(ValueError, match=r"Params\.beta must be in \[0\.0, inf\]"):
+    with pytest.raises(ValueError, match=r"Params\.beta must be finite and in \[0, inf\)"):
         jb.Params(beta=float("nan"))
     with pytest.raises(ValueError, match=r"Capacity\.pairs must be an integer >= 1"):
         jb.Capacity(pairs=0)
@@ -330,7 +334,7 @@ def test_bad_configuration_raises_clear_errors():
 
 def test_save_steps_are_evenly_spaced_and_end_at_the_last_step():
     for n_steps, n_saves in ((800, 1), (800, 4), (10, 3), (7, 7)):
-        steps = np.asarray(_simulate._save_steps(n_steps, n_saves))
+        steps = np.asarray(_simulate.save_times(0.0, jnp.asarray(1.0), n_steps, n_saves))
         assert steps.shape == (n_saves,) and steps[-1] == n_steps
         exact = n_steps * np.arange(1, n_saves + 1) / n_saves
         np.testing.assert_allclose(steps, exact, atol=0.5)

@@ -54,10 +54,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxballast as jb  # noqa: E402
-from jaxballast import _metrics  # noqa: E402
+from jaxballast import (  # noqa: E402
+    HARD,
+    Park,
+    _metrics,  # noqa: E402
+    park_solve,
+)
 from jaxballast._config import Capacity  # noqa: E402
-from jaxballast._dynamics import Status, all_bodies  # noqa: E402
-from jaxballast.integrators._park import Park, park_solve  # noqa: E402
+from jaxballast._dynamics import all_bodies  # noqa: E402
 from jaxballast.scenes import FillSpec, fill_scene  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -67,7 +71,7 @@ ADAPT_MAX_STEPS = 20_000  # accepted + rejected steps per adaptive call (one sav
 KV_MAX_STEPS = 2_000  # the same for Kvaerno5 (~0.1-0.3 s a step at 30 grains)
 SHORT = 64  # status bit (this script's): an adaptive call ended before its interval did
 TIMEOUT = 128  # status bit (this script's): the run was stopped after `max_wall` seconds
-STOP = Status.HARD | SHORT | TIMEOUT
+STOP = int(HARD) | SHORT | TIMEOUT
 COLUMNS = [
     "preset", "figure", "variant", "label", "n_grains", "friction", "k_c", "dt", "rtol",
     "t_end", "status", "finished", "wall_s", "cpu_s", "compile_s", "load_before",
@@ -161,7 +165,7 @@ def ladder_dt(save_dt: float, p: int) -> float:
 
 def stable_p(scene, save_dt: float) -> int:
     """The smallest ladder multiplier whose step is <= ``jb.stable_step``."""
-    h = float(jb.stable_step(scene.params, scene.shapes, scene.n_grains))
+    h = float(jb.stable_step(scene))
     return max(1, math.ceil(save_dt / (CHUNK * h) - 1e-9))
 
 
@@ -199,7 +203,7 @@ class Runner:
 
     def _fixed_explicit(self, state, interval):
         for _ in range(self._n_calls(interval)):
-            sol = jb.solve(self.scene, state, CHUNK, self.dt)
+            sol = jb.solve(self.scene, state, CHUNK * self.dt, self.dt, max_steps=CHUNK + 1)
             self.status |= int(sol.status)
             self.calls_steps += CHUNK
             state = sol.final
@@ -234,7 +238,7 @@ class Runner:
         return state
 
     def _kvaerno(self, state, interval):
-        from jaxballast.integrators import reference_solve
+        from jaxballast import reference_solve
 
         t1 = float(state.t) + interval
         sol, stats = reference_solve(
@@ -364,7 +368,7 @@ def errors(out: dict, traj, ref_out: dict, ref_traj) -> dict:
 
 def _has_kvaerno() -> bool:
     try:
-        from jaxballast.integrators import reference_solve  # noqa: F401
+        from jaxballast import reference_solve  # noqa: F401
     except ImportError:
         return False
     return True

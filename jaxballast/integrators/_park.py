@@ -2,7 +2,7 @@ r"""Park's implicit method (fixed or adaptive step, and BDF2) with a block-diago
 iteration.
 
 Park (1975) averages BDF2 and BDF3 and applies the formula to both the poses and the
-velocities (numerics.md §1.1):
+velocities:
 
 .. math::  v_{n+1} = \frac{10 q_{n+1} - 15 q_n + 6 q_{n-1} - q_{n-2}}{6h},\qquad
            a_{n+1} = \frac{10 v_{n+1} - 15 v_n + 6 v_{n-1} - v_{n-2}}{6h}
@@ -33,7 +33,8 @@ fast (contact) modes.
   after any slow iteration (``theta > 0.5``), and otherwise reused (a chord iteration, as
   diffrax's ``VeryChord``): building the blocks (a ``jacfwd`` per contact) costs far more
   than a residual; ``"iteration"`` rebuilds it at every iterate.
-- **Stop test** (Hairer and Wanner, numerics.md §1.3): ``theta_k = |dq_k| / |dq_{k-1}|``;
+- **Stop test** (Hairer and Wanner's estimate of the iteration error):
+  ``theta_k = |dq_k| / |dq_{k-1}|``;
   converged when ``eta_k |dq_k| <= kappa`` with ``eta_k = theta_k / (1 - theta_k)``, at the
   first iteration when ``|dq_0| <= kappa`` (no rate is carried over from the last step: a
   contact that opens or closes changes it), or when ``|dq_k| <= 1e-3 kappa`` (round-off).
@@ -44,7 +45,7 @@ fast (contact) modes.
   iterations without convergence. With a constant step a failed step is accepted,
   counted and flagged with :data:`NEWTON`; with an adaptive controller its error estimate
   is ``inf`` and the controller rejects it.
-- **Adaptive step** (numerics.md §1.2): the Milne estimate ``E = (y_{n+1} - y^P)/11`` of
+- **Adaptive step**: the Milne estimate ``E = (y_{n+1} - y^P)/11`` of
   ``q`` and ``v`` (corrector error ``h^3 y'''/10``, predictor error ``-h^3 y'''``) is the
   ``y_error`` of every step, for a diffrax controller (error order 3); when the step
   changes from ``h`` to ``r h`` the history is resampled on the quadratic through the three
@@ -54,7 +55,7 @@ fast (contact) modes.
   error ``2 h^3 y'''/9``, so ``E = 2 (y_{n+1} - y^P)/11``. Twice Park's error constant and
   more numerical damping: a reference for comparisons.
 - **Start:** a Taylor history at ``t0`` with ``a_0 = M^{-1} F(q_0, v_0)``:
-  ``q_{-j} = q_0 - j h v_0 + (j h)^2 a_0 / 2``, ``v_{-j} = v_0 - j h a_0`` (numerics.md §1.2).
+  ``q_{-j} = q_0 - j h v_0 + (j h)^2 a_0 / 2``, ``v_{-j} = v_0 - j h a_0``.
 
 Reference: K. C. Park, "An improved stiffly stable method for direct integration of
 nonlinear structural dynamic equations", J. Appl. Mech. 42 (1975) 464-470.
@@ -84,7 +85,6 @@ __all__ = [
     "ParkState",
     "park_residual",
     "park_state",
-    "park_solve",
     "resample_history",
 ]
 
@@ -196,7 +196,7 @@ def _history(q0, v0, st: ParkState, h, method: Method = "park", depth_mask=False
 def resample_history(y0, y1, y2, r):
     """The history ``(y_{n-1}, y_{n-2})`` respaced from step ``h`` to ``r h``: values at
     ``tau = -r`` and ``-2 r`` of the quadratic through ``y_n, y_{n-1}, y_{n-2}`` (``tau =
-    (t - t_n)/h``; numerics.md §1.2):
+    (t - t_n)/h``):
 
     .. math::  y(\tau) = y_n + \tau (3y_n - 4y_{n-1} + y_{n-2})/2
                + \tau^2 (y_n - 2y_{n-1} + y_{n-2})/2

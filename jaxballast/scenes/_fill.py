@@ -98,7 +98,7 @@ def fill_scene(
     capacity = capacity or default_capacity(spec.n_grains, skin=0.1 * d_mean)
     scene, q0 = make_scene(
         placed, boundaries, density=spec.density, params=params, config=config,
-        capacity=capacity,
+        capacity=capacity, container=(0.0, 0.0, width, wall),
     )  # fmt: skip
     return scene, initial_state(scene, q0), (0.0, 0.0, width, wall)
 
@@ -111,12 +111,17 @@ def fill(
     settle_speed: float = 0.01,
     n_saves: int = 50,
     progress: bool = False,
+    series: bool = False,
 ) -> Run:
     """Drop the grains under gravity until they settle or ``t_max`` (s).
 
     Settled means a kinetic energy below that of every grain moving at ``settle_speed``
-    (m/s). ``dt`` defaults to :func:`stable_step` for the scene."""
+    (m/s). ``dt`` defaults to :func:`stable_step` for the scene. With `series`, the metric
+    series of :func:`jaxballast.solve` are saved at the ``n_saves`` times."""
     dt = float(stable_step(scene)) if dt is None else dt
     mass = float(np.asarray(scene.shapes.mass[: scene.n_grains]).sum())
     settle = Settle(kinetic_energy=0.5 * mass * settle_speed**2, min_time=0.1)
-    return simulate(scene, state, t_max, dt, n_saves=n_saves, settle=settle, progress=progress)
+    return simulate(
+        scene, state, t_max, dt, n_saves=n_saves, settle=settle, progress=progress,
+        series=series and n_saves > 0,
+    )  # fmt: skip

@@ -1,0 +1,181 @@
+"""The one run driver (jaxballast._simulate): every solver on one save grid and one solution
+layout, traced durations, bounded memory, the checked loop's errors, Ctrl-C, series saved
+inside the solve. float64 (conftest). One small scene keeps the number of compiles down."""
+
+import contextlib
+import functools
+import math
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import square
+
+import jaxballast as jb
+from jaxballast import _simulate
+from jaxballast._state import decode_status, encode_status
+
+
+@functools.cache
+def drop():
+    """Two squares released just above the floor of a box, the upper one turned: they land,
+    bounce and come to rest within ~0.1 s."""
+    grains = [square(0.10, 0.0252, 0.05), square(0.105, 0.0905, 0.05, phi=0.3)]
+    scene, q0 = jb.make_scene(grains, jb.box_polygons(0.3, 0.2, 0.02))
+    scene = scene.with_config(friction="regularized")  # so the reference solver runs too
+    return scene, jb.initial_state(scene, q0)
+
+
+DT = 1e-4
+
+
+def test_every_solver_saves_at_the_same_times_in_the_same_layout():
+    scene, state = drop()
+    pid = diffrax.PIDController(rtol=1e-3, atol=1e-6, pcoeff=0.3, icoeff=0.3)
+    runs = {
+        "explicit": jb.solve(scene, state, 0.03, DT, n_saves=7),
+        "park": jb.solve(scene, state, 0.03, DT, n_saves=7, solver=jb.Park()),
+        "park_adaptive": jb.solve(
+            scene, state, 0.03, DT, n_saves=7, solver=jb.Park(), stepsize_controller=pid
+        ),
+        "reference": jb.solve(  # any diffrax solver (Tsit5 compiles fastest)
+            scene, state, 0.03, DT, n_saves=7, solver=diffrax.Tsit5(), stepsize_controller=pid
+        ),
+        "park_alias": jb.park_solve(scene, state, 300, DT, n_saves=7)[0],
+    }
+    grid = 0.0 + DT * np.round(300 * np.arange(1, 8) / 7)
+    for name, sol in runs.items():
+        np.testing.assert_allclose(np.asarray(sol.ts), grid, rtol=0, atol=1e-15, err_msg=name)
+        assert sol.q.shape == (7, 2, 3) and sol.v.shape == (7, 2, 3), name
+        assert int(sol.status) == 0, (name, jb.Status.of(sol.status).describe())
+        assert float(sol.final.t) == pytest.approx(0.03, abs=1e-15), name
+    # the same physics: saved poses agree to the integrators' accuracy (~1e-4 m here)
+    for name in ("park", "park_adaptive", "reference"):
+        err = np.max(np.abs(np.asarray(runs[name].q - runs["explicit"].q)))
+        assert err < 2e-3, (name, err)
+    assert isinstance(runs["park"].final.contacts, jb.ParkState)
+    assert isinstance(runs["explicit"].final.contacts, jb.ContactState)
+
+
+def test_status_is_a_named_flag_type_and_its_float_encoding_is_hidden():
+    code = jb.Status.OVERFLOW | jb.Status.NEWTON
+    assert code.describe() == "OVERFLOW|NEWTON" and jb.Status.of(0).describe() == "OK"
+    assert jb.Status.NEWTON not in jb.HARD and jb.Status.NONFINITE in jb.HARD
+    back = decode_status(encode_status(int(code)))
+    assert back.dtype == jnp.int32 and jb.Status.of(back) == code
+
+
+def test_a_new_duration_reuses_the_compiled_program():
+    scene, state = drop()
+    jb.solve(scene, state, 0.010, DT)  # warm
+    with count_compiles() as compiles:
+        a = jb.solve(scene, state, 0.012, DT)  # 120 steps: the same power-of-two bucket
+    assert compiles == [] and float(a.final.t) == pytest.approx(0.012, abs=1e-15)
+
+
+def test_memory_does_not_grow_with_the_number_of_steps():
+    """10^8 steps asked for, 64 allowed: the solve returns at once with STEPS raised (before,
+    a grid of every step was allocated first)."""
+    scene, state = drop()
+    sol = jb.solve(scene, state, 1e4, DT, max_steps=64)
+    assert jb.Status.STEPS in jb.Status.of(sol.status)
+    assert float(sol.final.t) == pytest.approx(64 * DT)
+
+
+def test_simulate_refuses_a_step_above_the_stable_step_and_accepts_jax_scalars():
+    scene, state = drop()
+    stable = jb.stable_step(scene)  # a JAX scalar is accepted as dt
+    run = jb.simulate(scene, state, 50 * float(stable), stable)
+    assert float(run.final.t) == pytest.approx(50 * float(stable))
+    with pytest.raises(jb.SimulationError, match="above the stable step"):
+        jb.simulate(scene, state, 0.01, 2.0 * float(stable))
+    with pytest.raises(ValueError, match="dt must be a finite time > 0"):
+        jb.simulate(scene, state, 0.01, -1e-4)
+    # the pure solve refuses them too (before, 10x the step put grains 60 m up, status 0)
+    with pytest.raises(jb.SimulationError, match="above the stable step"):
+        jb.solve(scene, state, 0.01, 10.0 * float(stable))
+    with pytest.raises(ValueError, match="dt must be a finite time > 0"):
+        jb.solve(scene, state, 0.01, -1e-4)
+
+
+def test_energy_growth_of_an_undriven_damped_scene_is_an_error():
+    """At 3x the stable step (allowed explicitly) the explicit scheme pumps energy into the
+    contacts; the checked loop stops with a clear error instead of returning grains flying."""
+    scene, state = drop()
+    stable = float(jb.stable_step(scene))
+    with pytest.raises(jb.SimulationError, match="left its stable regime|non-finite"):
+        jb.simulate(scene, state, 0.2, 3.0 * stable, allow_unstable=True, chunk_steps=64)
+
+
+def test_stable_step_respects_the_configuration():
+    scene, _ = drop()
+    base = float(jb.stable_step(scene.with_config(friction="stick_slip")))
+    undamped = float(jb.stable_step(scene.with_config(damping=False, friction="stick_slip")))
+    no_stick = float(jb.stable_step(scene.with_config(friction="none")))
+    beta, kappa = float(scene.params.beta), float(scene.params.kappa_t)
+    ratio = (math.sqrt(1 + beta**2) - beta) * 1.0
+    assert undamped == pytest.approx(base / ratio, rel=1e-12)
+    assert no_stick == pytest.approx(base * math.sqrt(1 + kappa), rel=1e-12)
+
+
+def test_ctrl_c_stops_between_chunks_with_the_last_state(monkeypatch):
+    scene, state = drop()
+    calls = []
+    real = jax.block_until_ready
+
+    def interrupt_second(x):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(x)
+
+    monkeypatch.setattr(_simulate.jax, "block_until_ready", interrupt_second)
+    with pytest.raises(jb.Interrupted, match="interrupted at t = ") as info:
+        jb.simulate(scene, state, 0.05, DT, chunk_steps=100)
+    assert isinstance(info.value, KeyboardInterrupt)
+    assert float(info.value.state.t) == pytest.approx(100 * DT)
+
+
+def test_chunked_simulate_equals_one_solve():
+    scene, state = drop()
+    one = jb.solve(scene, state, 0.02, DT, n_saves=5)
+    run = jb.simulate(scene, state, 0.02, DT, n_saves=5, chunk_steps=70)
+    np.testing.assert_array_equal(np.asarray(run.solution.ts), np.asarray(one.ts))
+    np.testing.assert_allclose(np.asarray(run.solution.q), np.asarray(one.q), atol=1e-12)
+    assert int(run.solution.steps) == 200
+
+
+def test_series_are_saved_inside_the_solve():
+    """Energies and speeds equal the metrics of the saved states; at rest the base carries
+    the weight of both squares (Park: forces at the end of the step)."""
+    scene, state = drop()
+    sol = jb.solve(scene, state, 0.3, DT, n_saves=3, series=True, solver=jb.Park())
+    s = sol.series
+    for i in range(3):
+        st = jb.State(sol.ts[i], sol.q[i], sol.v[i], None)
+        assert float(s["kinetic_energy"][i]) == pytest.approx(
+            float(jb.metrics.kinetic_energy(scene, st)), rel=1e-9, abs=1e-15
+        )
+        assert float(s["cog_height"][i]) == pytest.approx(float(jb.metrics.cog_height(scene, st)))
+    weight = float(jnp.sum(scene.shapes.mass[:2]) * scene.params.g)
+    base_fy = -float(s["reactions"][-1, 0, 1])
+    assert base_fy == pytest.approx(weight, rel=1e-3)
+    assert float(s["contacts"][-1]) >= 4 and float(s["coordination"][-1]) == pytest.approx(1.5)
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """Count backend compilations inside the block (a list, one entry per compile)."""
+    seen = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            seen.append(kw.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield seen
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
