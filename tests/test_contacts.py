@@ -57,10 +57,10 @@ def _stack():
 
 
 def test_detect_evaluate_commit_compose_to_update_contacts():
+    import equinox as eqx
+
     from jaxballast._contacts import commit, detect, evaluate, update_contacts
     from jaxballast._dynamics import all_bodies
-
-    import equinox as eqx
 
     detect, evaluate, commit = map(eqx.filter_jit, (detect, evaluate, commit))
     update_contacts = eqx.filter_jit(update_contacts)
