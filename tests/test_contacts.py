@@ -86,8 +86,11 @@ def test_detect_evaluate_commit_compose_to_update_contacts():
 
 
 def test_gravity_is_applied_once_and_reactions_balance_the_loads():
+    import equinox as eqx
+
     from jaxballast._dynamics import fresh_loads, mass_matrix
 
+    fresh_loads = eqx.filter_jit(fresh_loads)
     scene, state = _stack()
     off = scene.with_config(gravity=False)
     h = jnp.zeros(())

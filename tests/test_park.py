@@ -270,19 +270,18 @@ def test_runs_through_solve_and_park_solve():
     scene, q0 = _scene(_random_grains())
     state = jb.initial_state(scene, q0)
     n, dt = 40, 1e-4
-    sol, park = park_solve(scene, state, n, dt, n_saves=4)
+    plain = jb.solve(scene, state, n * dt, dt, solver=Park())  # the alias: test_driver.py
+    park = plain.final.contacts
     y, ref, _, _, _ = _run(Park(), scene, q0, jnp.zeros_like(q0), n, dt)
-    np.testing.assert_allclose(sol.final.q, y.q, rtol=0, atol=1e-12)  # times round apart
-    assert isinstance(sol.final.contacts, jb.ParkState) and int(sol.steps) == n
-    assert isinstance(sol.final.contact_state, jb.ContactState)
-    assert int(park.total_iters) == int(ref.total_iters) and sol.q.shape == (4, 3, 3)
+    np.testing.assert_allclose(plain.final.q, y.q, rtol=0, atol=1e-12)  # times round apart
+    assert isinstance(park, jb.ParkState) and int(plain.steps) == n
+    assert isinstance(plain.final.contact_state, jb.ContactState)
+    assert int(park.total_iters) == int(ref.total_iters)
+    assert int(plain.stats["newton_iters"]) == int(ref.total_iters)
 
     via_solve = jb.solve(scene, park_state(scene, state, dt), n * dt, dt, solver=Park())
-    np.testing.assert_allclose(via_solve.final.q, sol.final.q, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(via_solve.final.q, plain.final.q, rtol=0, atol=1e-15)
     assert isinstance(via_solve.final.contacts, jb.ParkState)
-    plain = jb.solve(scene, state, n * dt, dt, solver=Park())
-    np.testing.assert_allclose(plain.final.q, sol.final.q, rtol=0, atol=1e-15)
-    assert isinstance(plain.final.contacts, jb.ParkState)
     half = jb.solve(scene, state, (n // 2) * dt, dt, solver=Park(), max_steps=64)
     rest = jb.solve(scene, half.final, (n - n // 2) * dt, dt, solver=Park(), max_steps=64)
     np.testing.assert_allclose(rest.final.q, plain.final.q, rtol=0, atol=1e-13)

@@ -104,6 +104,7 @@ def test_bad_arguments_raise_naming_the_field(resting, change, field):
         jb.reference_simulate(scene, state, t_end, **kw)
 
 
+@pytest.mark.slow  # the grow-and-retry loop is simulate's, tested in test_simulate.py
 def test_tiny_contact_buffer_overflows_and_the_checked_run_grows_it(resting):
     """With room for 2 contacts (6 needed) the solve stops with OVERFLOW; the checked run
     grows the buffer and then agrees with the default-capacity run (1e-12 m)."""
