@@ -567,8 +567,8 @@ def simulate(
     if dt0 is not None and not isinstance(dt0, str):
         _check_time("dt0", dt0)
     n_total = max(1, round(d / h))
-    k = _chunk(scene, n_total, chunk_steps)
-    steps = _max_steps(max_steps, k * h, h, adaptive)
+    k = _chunk(scene, chunk_steps)
+    steps = _max_steps(max_steps, k * h, h, adaptive)  # one program for any duration
     n_columns = None
     if series and getattr(scene, "container", None) is not None:
         n_columns = _m.bed_columns(scene)
@@ -635,15 +635,14 @@ def _interrupt_message(st: State) -> str:
     )
 
 
-def _chunk(scene: Scene, n_total: int, chunk_steps: int | None) -> int:
+def _chunk(scene: Scene, chunk_steps: int | None) -> int:
     """Steps per chunk: `chunk_steps`, or about 2e5 body-steps (roughly half a second of CPU
     work); a deterministic function of the scene size, so results do not depend on timing."""
     if chunk_steps is not None:
         if not (isinstance(chunk_steps, int) and chunk_steps >= 1):
             raise ValueError(f"chunk_steps must be an integer >= 1; got {chunk_steps!r}")
-        return min(chunk_steps, n_total)
-    target = max(64, min(8192, 200_000 // max(1, scene.n_bodies)))
-    return min(target, n_total)
+        return chunk_steps
+    return max(64, min(8192, 200_000 // max(1, scene.n_bodies)))
 
 
 def _raise_on(status: Status, sol: Solution, dt: float, scene: Scene):

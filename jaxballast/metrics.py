@@ -189,35 +189,45 @@ def _reactions(scene, q_all, cf: ContactForces):
     return body_loads(scene.n_bodies, q_all, cf)[scene.n_grains :]
 
 
-def boundary_reactions(scene, state: State) -> Float[Array, "B 3"]:
-    """Loads ``(Fx, Fy, Mz)`` the grains exert on each boundary body (N/m, N/m, N m/m)."""
-    cf = contacts(scene, state)
+def _given(scene, state, cf) -> ContactForces:
+    """The contact forces passed in (e.g. from :func:`contacts`, to reuse them across
+    metrics), or those of ``state``."""
+    return contacts(scene, state) if cf is None else cf
+
+
+def boundary_reactions(scene, state: State, cf: ContactForces | None = None) -> Float[Array, "B 3"]:
+    """Loads ``(Fx, Fy, Mz)`` the grains exert on each boundary body (N/m, N/m, N m/m);
+    `cf` the contact forces of ``state`` if already computed (every contact metric takes
+    them)."""
+    cf = _given(scene, state, cf)
     return _reactions(scene, bodies(scene, state)[0], cf)
 
 
-def observed(scene, state: State) -> Observed:
+def observed(scene, state: State, cf: ContactForces | None = None) -> Observed:
     """The contact quantities of ``state`` (reactions, contact count, largest and mean force,
     coordination number) as the series of a solve record them."""
-    cf = contacts(scene, state)
+    cf = _given(scene, state, cf)
     return observe(scene, cf, _reactions(scene, bodies(scene, state)[0], cf))
 
 
-def coordination_number(scene, state: State) -> Float[Array, ""]:
+def coordination_number(scene, state: State, cf: ContactForces | None = None):
     """Mean number of distinct contacting partners per grain (boundaries count as partners)."""
-    cf = contacts(scene, state)
+    cf = _given(scene, state, cf)
     return m.coordination_number(scene.n_grains, cf.body_a, cf.body_b, cf.mask)
 
 
-def contact_force_per_grain(scene, state: State) -> Float[Array, " bodies"]:
-    """Summed contact force magnitude on each body (N/m)."""
-    cf = contacts(scene, state)
+def contact_force_per_grain(scene, state: State, cf: ContactForces | None = None):
+    """Summed contact force magnitude on each body ``(bodies,)`` (N/m)."""
+    cf = _given(scene, state, cf)
     return m.contact_force_per_grain(scene.n_bodies, cf.body_a, cf.body_b, cf.force, cf.mask)
 
 
-def force_chains(scene, state: State, grains_only: bool = True) -> m.ForceChains:
+def force_chains(
+    scene, state: State, grains_only: bool = True, cf: ContactForces | None = None
+) -> m.ForceChains:
     """Segments between the centres of contacting bodies weighted by the force they carry
     (grain-grain pairs only, by default)."""
-    cf = contacts(scene, state)
+    cf = _given(scene, state, cf)
     q_all = bodies(scene, state)[0]
     n = scene.n_grains if grains_only else None
     return m.force_chain_segments(q_all, cf.body_a, cf.body_b, cf.force, cf.mask, n)

@@ -29,6 +29,7 @@ def drop():
 
 
 DT = 1e-4
+CHECKED = dict(n_saves=5, chunk_steps=100)  # every simulate call here shares one program
 
 
 def test_every_solver_saves_at_the_same_times_in_the_same_layout():
@@ -87,7 +88,7 @@ def test_memory_does_not_grow_with_the_number_of_steps():
 def test_simulate_refuses_a_step_above_the_stable_step_and_accepts_jax_scalars():
     scene, state = drop()
     stable = jb.stable_step(scene)  # a JAX scalar is accepted as dt
-    run = jb.simulate(scene, state, 50 * float(stable), stable)
+    run = jb.simulate(scene, state, 50 * float(stable), stable, **CHECKED)
     assert float(run.final.t) == pytest.approx(50 * float(stable))
     with pytest.raises(jb.SimulationError, match="above the stable step"):
         jb.simulate(scene, state, 0.01, 2.0 * float(stable))
@@ -106,7 +107,7 @@ def test_energy_growth_of_an_undriven_damped_scene_is_an_error():
     scene, state = drop()
     stable = float(jb.stable_step(scene))
     with pytest.raises(jb.SimulationError, match="left its stable regime|non-finite"):
-        jb.simulate(scene, state, 0.2, 3.0 * stable, allow_unstable=True, chunk_steps=64)
+        jb.simulate(scene, state, 0.2, 3.0 * stable, allow_unstable=True, **CHECKED)
 
 
 def test_stable_step_respects_the_configuration():
@@ -133,7 +134,7 @@ def test_ctrl_c_stops_between_chunks_with_the_last_state(monkeypatch):
 
     monkeypatch.setattr(_simulate.jax, "block_until_ready", interrupt_second)
     with pytest.raises(jb.Interrupted, match="interrupted at t = ") as info:
-        jb.simulate(scene, state, 0.05, DT, chunk_steps=100)
+        jb.simulate(scene, state, 0.05, DT, **CHECKED)
     assert isinstance(info.value, KeyboardInterrupt)
     assert float(info.value.state.t) == pytest.approx(100 * DT)
 
@@ -141,7 +142,7 @@ def test_ctrl_c_stops_between_chunks_with_the_last_state(monkeypatch):
 def test_chunked_simulate_equals_one_solve():
     scene, state = drop()
     one = jb.solve(scene, state, 0.02, DT, n_saves=5)
-    run = jb.simulate(scene, state, 0.02, DT, n_saves=5, chunk_steps=70)
+    run = jb.simulate(scene, state, 0.02, DT, n_saves=5, chunk_steps=70)  # same program
     np.testing.assert_array_equal(np.asarray(run.solution.ts), np.asarray(one.ts))
     np.testing.assert_allclose(np.asarray(run.solution.q), np.asarray(one.q), atol=1e-12)
     assert int(run.solution.steps) == 200

@@ -148,6 +148,7 @@ def test_order_two_park_bdf2_one_explicit():
 # (stiff contacts: tests/test_hard_cases.py)
 
 
+@pytest.mark.slow  # a comparison of convergence rates, not of results
 def test_block_jacobian_beats_fixed_point():
     """At h k_c = 0.25 the per-body blocks converge in fewer iterations than the plain
     fixed point G = M a0/h^2 (which fails on many steps)."""
@@ -193,6 +194,7 @@ def impact_state():
     return scene, y, state, n * dt, dt
 
 
+@pytest.mark.slow  # the dense variant is for small N only; the block one is tested throughout
 def test_dense_equals_block_at_convergence(impact_state):
     """From a landing state the dense Newton and the block iteration reach the same q (to
     the tolerance), the dense one in no more iterations."""
