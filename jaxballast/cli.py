@@ -530,10 +530,16 @@ def _commit(tmp: Path, target: Path, overwrite: bool):
         raise
 
 
+_PLOTTED = (  # series.png; every series is in state.npz
+    "bed_height", "porosity", "kinetic_energy", "cog_height", "mean_speed", "max_speed",
+    "coordination", "max_force", "base_fy",
+)  # fmt: skip
+
+
 def _series_figure(series: dict):
     from . import viz
 
-    shown = {k: v for k, v in series.items() if k != "t"}
+    shown = {k: series[k] for k in _PLOTTED if k in series}
     return viz.plot_series(series["t"], shown)
 
 
