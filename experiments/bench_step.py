@@ -94,7 +94,7 @@ def _load(path: pathlib.Path) -> tuple[jb.Scene, jb.State]:
     polys = np.split(d["vertices"], np.cumsum(d["n_vertices"])[:-1])
     x0, y0, x1, y1 = d["box"]
     walls = jb.box_polygons(x1 - x0, y1 - y0, thickness=0.05 * (x1 - x0))
-    scene, q0 = jb.make_scene(list(polys), walls)
+    scene, q0 = jb.make_scene(list(polys), walls, allow_overlap=True)  # a settled bed
     # make_scene puts each body frame at its centroid with angle 0: the same bodies, same
     # poses as in the packing, so only the velocities need restoring.
     return scene, jb.initial_state(scene, q0, jnp.asarray(d["v"]))

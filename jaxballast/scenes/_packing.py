@@ -94,9 +94,9 @@ def settled_packing(
     gap = 0.02 * width0 / math.sqrt(len(polygons))
     tiled, width, height = tile_bed(polygons, width0, n_grains, gap)
     walls = box_polygons(width, 1.5 * height, thickness=0.05 * width)
-    scene, q0 = make_scene(
+    scene, q0 = make_scene(  # settled grains overlap by their contact depths: allowed here
         tiled, walls, params=scene0.params, config=scene0.config,
-        capacity=default_capacity(len(tiled), skin=scene0.capacity.skin),
+        capacity=default_capacity(len(tiled), skin=scene0.capacity.skin), allow_overlap=True,
     )  # fmt: skip
     dt = float(stable_step(scene))
     run = simulate(scene, initial_state(scene, q0), relax_time, dt)
