@@ -243,7 +243,7 @@ def save_times(t0, dt, n, n_saves: int):
 @eqx.filter_jit
 def _solve(
     scene, state, duration, dt, dt0, save_ts, *, solver, n_saves, series, n_columns, settle,
-    controller, max_steps, adjoint, progress, adaptive, t_origin=None,
+    controller, max_steps, adjoint, progress, adaptive, t_origin=None, energy=False,
 ):  # fmt: skip
     grain = isinstance(solver, GrainSolver)
     t0 = state.t
@@ -283,7 +283,14 @@ def _solve(
         adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
         progress_meter=meter,
     )
-    return _solution(scene, solver, sol, n_saves, series, adaptive, grain)
+    out = _solution(scene, solver, sol, n_saves, series, adaptive, grain)
+    if energy:  # for simulate's check, inside the same program
+        stats = dict(
+            out.stats, energy_start=_mechanical_energy(scene, state),
+            energy_end=_mechanical_energy(scene, out.final),
+        )  # fmt: skip
+        out = eqx.tree_at(lambda s: s.stats, out, stats)
+    return out
 
 
 def vector_field(t, y: Kin, scene: Scene) -> Kin:
@@ -575,7 +582,8 @@ def simulate(
     dtype = jnp.asarray(state.q).dtype
     t0 = float(state.t)
     grid = np.asarray(save_times(jnp.asarray(t0, dtype), jnp.asarray(h, dtype), n_total, n_saves))
-    energy = _Energy(scene, state) if check_energy and _undriven_damped(scene) else None
+    check = bool(check_energy) and _undriven_damped(scene)
+    energy = None
     first = h if isinstance(dt0, str) else dt0
     pieces, retries, done, st = [], 0, 0, state
     bar = _progress_bar(progress, d)
@@ -592,6 +600,7 @@ def simulate(
                     n_saves=n_saves, series=series, n_columns=n_columns, settle=settle,
                     controller=stepsize_controller, max_steps=steps, adjoint=None,
                     progress=False, adaptive=adaptive, t_origin=jnp.asarray(t0, dtype),
+                    energy=check,
                 )  # fmt: skip
                 jax.block_until_ready(sol.final.q)
             except KeyboardInterrupt:
@@ -609,8 +618,9 @@ def simulate(
             st = sol.final
             if bar is not None:
                 bar.update(float(st.t) - bar.n - t0)
-            if energy is not None:
-                energy.check(scene, st)
+            if check:
+                energy = energy or _Energy(scene, state, float(sol.stats["energy_start"]))
+                energy.check(st, float(sol.stats["energy_end"]))
             if bool(sol.settled):
                 break
     finally:
@@ -691,9 +701,12 @@ def _merge(pieces, grid, n_saves: int, series: bool) -> Solution:
         return jax.tree_util.tree_map(lambda *r: jnp.stack(r), *rows)
 
     ts = gather(lambda s: s.ts)
-    stats = {k: sum(int(p[2].stats[k]) for p in pieces) for k in last.stats if k != "result"}
+    stats = {k: sum(int(p[2].stats[k]) for p in pieces) for k in ("accepted", "rejected")}
     stats["result"] = int(last.stats["result"])
-    if "newton_iters" in stats:  # Park counters are cumulative in its state
+    if "energy_end" in last.stats:
+        stats["energy_start"] = float(pieces[0][2].stats["energy_start"])
+        stats["energy_end"] = float(last.stats["energy_end"])
+    if "newton_iters" in last.stats:  # Park counters are cumulative in its state
         stats["newton_iters"] = int(last.stats["newton_iters"])
         stats["newton_failed"] = int(last.stats["newton_failed"])
     status = 0
@@ -723,15 +736,15 @@ class _Energy:
     """The mechanical energy check of :func:`simulate` (kinetic + gravitational + elastic
     must not grow in a damped scene without moving boundaries)."""
 
-    def __init__(self, scene: Scene, state: State):
-        self.start = float(_mechanical_energy(scene, state))
-        d = float(_m.mean_grain_size(scene))
-        weight = float(jnp.sum(scene.shapes.mass[: scene.n_grains]) * scene.params.g)
-        self.slack = 0.05 * d * max(weight, 1e-300) + 1e-12
-        self.slack += 0.05 * abs(float(_m.kinetic_energy(scene, state)))
+    def __init__(self, scene: Scene, state: State, start: float):
+        self.start = start
+        g = scene.n_grains
+        d = 2.0 * float(np.mean(np.asarray(scene.shapes.radius[:g])))
+        weight = float(np.sum(np.asarray(scene.shapes.mass[:g])) * np.max(scene.params.g))
+        kinetic = 0.5 * float(np.sum(np.asarray(_mass_diag(scene)) * np.asarray(state.v) ** 2))
+        self.slack = 0.05 * d * max(weight, 1e-300) + 0.05 * kinetic + 1e-12
 
-    def check(self, scene: Scene, state: State):
-        e = float(_mechanical_energy(scene, state))
+    def check(self, state: State, e: float):
         if e > self.start + self.slack:
             raise SimulationError(
                 f"the mechanical energy of this damped, undriven scene grew from "
@@ -740,7 +753,11 @@ class _Energy:
             )
 
 
-@eqx.filter_jit
+def _mass_diag(scene: Scene):
+    g = scene.n_grains
+    return np.stack([np.asarray(scene.shapes.mass[:g])] * 2 + [scene.shapes.inertia[:g]], 1)
+
+
 def _mechanical_energy(scene: Scene, state: State):
     return (
         _m.kinetic_energy(scene, state)

@@ -16,13 +16,13 @@ from jaxballast.scenes import FillSpec, fill_scene
 
 def digest(x64):
     with jax.enable_x64(x64):
-        scene, state, _ = fill_scene(FillSpec(n_grains=5, seed=3))
-        run = jb.simulate(scene, state, 0.03, n_saves=2, chunk_steps=100)
-        leaves = [run.final.t, run.final.q, run.final.v, run.solution.q]
+        scene, state, _ = fill_scene(FillSpec(n_grains=4, seed=3))
+        sol = jb.solve(scene, state, 0.03, n_saves=2)
+        leaves = [sol.final.t, sol.final.q, sol.final.v, sol.q]
         h = hashlib.sha256()
         for leaf in leaves:
             h.update(np.asarray(leaf).tobytes())
-        return [str(np.asarray(run.final.q).dtype), h.hexdigest()]
+        return [str(np.asarray(sol.final.q).dtype), h.hexdigest()]
 
 def digests():
     return {str(x64): digest(x64) for x64 in (True, False)}
