@@ -3,6 +3,8 @@ oracles. Units: m."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import shapely
 from shapely.geometry.polygon import orient
@@ -102,3 +104,23 @@ def square_on(x, y_bottom, width) -> np.ndarray:
     """CCW square ``(4, 2)`` (m) of side ``width`` centred at ``x`` whose bottom edge lies
     at ``y_bottom``: a block standing on a floor there."""
     return square(x, y_bottom + 0.5 * width, width)
+
+
+@contextlib.contextmanager
+def count_compiles(name: str = ""):
+    """Count the backend compilations inside the block of functions whose name contains
+    `name` (a list of their names, one per compile)."""
+    import jax
+
+    seen = []
+
+    def listen(event, duration, **kw):
+        fun = str(kw.get("fun_name", ""))
+        if event == "/jax/core/compile/backend_compile_duration" and name in fun:
+            seen.append(fun)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield seen
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)

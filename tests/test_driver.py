@@ -2,7 +2,6 @@
 layout, traced durations, bounded memory, the checked loop's errors, Ctrl-C, series saved
 inside the solve. float64 (conftest). One small scene keeps the number of compiles down."""
 
-import contextlib
 import functools
 import math
 
@@ -11,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import square
+from helpers import count_compiles, square
 
 import jaxballast as jb
 from jaxballast import _simulate
@@ -164,19 +163,3 @@ def test_series_are_saved_inside_the_solve():
     base_fy = -float(s["reactions"][-1, 0, 1])
     assert base_fy == pytest.approx(weight, rel=1e-3)
     assert float(s["contacts"][-1]) >= 4 and float(s["coordination"][-1]) == pytest.approx(1.5)
-
-
-@contextlib.contextmanager
-def count_compiles():
-    """Count backend compilations inside the block (a list, one entry per compile)."""
-    seen = []
-
-    def listener(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            seen.append(kw.get("fun_name"))
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        yield seen
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)

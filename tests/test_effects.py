@@ -117,15 +117,20 @@ def config_of(name) -> dict:
     return ALL_OFF if name == "all_off" else ({} if name == "default" else SINGLE_ON[name])
 
 
-@pytest.mark.parametrize("name", ["all_off", "default", *SINGLE_ON])
-def test_scopes_present_exactly_for_effects_that_are_on(name):
+def effects_on(name) -> dict[str, bool]:
+    """Which optional effects the configuration `name` switches on."""
     config = jb.PhysicsConfig(**config_of(name))
-    on = {
+    return {
         "friction": config.friction != "none",
         "damping": config.damping,
         "gravity": config.gravity,
         "moving_boundaries": bool(config.moving_boundaries),
     }
+
+
+@pytest.mark.parametrize("name", ["all_off", "default", *SINGLE_ON])
+def test_scopes_present_exactly_for_effects_that_are_on(name):
+    on = effects_on(name)
     _, _, scopes, _ = census_of(name)
     for effect in EFFECTS:
         assert (effect in scopes) == on[effect], (name, effect, sorted(scopes))
@@ -161,13 +166,7 @@ def test_friction_off_has_no_friction_operations():
 @pytest.mark.parametrize("name", ["all_off", "default", "moving_boundaries", "regularized"])
 def test_every_solver_traces_exactly_the_effects_that_are_on(solver, name):
     """The same rule for the implicit step and the reference ODE as for the explicit step."""
-    config = jb.PhysicsConfig(**config_of(name))
-    on = {
-        "friction": config.friction != "none",
-        "damping": config.damping,
-        "gravity": config.gravity,
-        "moving_boundaries": bool(config.moving_boundaries),
-    }
+    on = effects_on(name)
     _, _, scopes, _ = census(step_jaxpr(solver, **config_of(name)))
     for effect in EFFECTS:
         assert (effect in scopes) == on[effect], (solver, name, effect, sorted(scopes))

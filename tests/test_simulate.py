@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import count_compiles
 
 import jaxballast as jb
 from jaxballast import Status, _simulate
@@ -393,35 +394,18 @@ def test_friction_history_survives_neighbour_list_rebuilds():
 # JIT hygiene
 
 
-@contextlib.contextmanager
-def count_compiles():
-    """Count backend compilations of ``jb.solve`` inside the block (a list, one per compile)."""
-    seen = []
-
-    def listen(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration" and "solve" in str(
-            kw.get("fun_name", "")
-        ):
-            seen.append(kw.get("fun_name"))
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        yield seen
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-
-
 def test_no_recompile_for_new_values_one_compile_for_a_new_config():
     scene, q0 = scene_of(pile(7))
     state = jb.initial_state(scene, q0)
     run(scene, state, N1)  # warm (compiled by earlier tests when run together)
-    with count_compiles() as compiles:
+    jb.simulate(scene, state, N1 * DT, DT)  # simulate's chunk program, warm too
+    with count_compiles("solve") as compiles:
         run(scene.with_params(beta=0.4, friction=0.3, k_c=2500.0), state, N1)
         run(scene, jb.initial_state(scene, q0 + 1e-3), N1)
         jb.simulate(scene, state, N1 * DT * 1.0001, DT * 1.0001)  # a new dt value
     assert compiles == []
     other = scene.with_config(clip_tension=False)
-    with count_compiles() as compiles:
+    with count_compiles("solve") as compiles:
         run(other, state, N1)
         run(other.with_params(beta=0.2), state, N1)
     assert len(compiles) == 1
