@@ -45,8 +45,8 @@ def polygon_area(vertices: np.ndarray) -> float:
 
 def _segments_intersect(p1, p2, q1, q2) -> bool:
     """Proper or touching intersection of closed segments p1p2 and q1q2."""
-    d1, d2 = _orient(q1, q2, p1), _orient(q1, q2, p2)
-    d3, d4 = _orient(p1, p2, q1), _orient(p1, p2, q2)
+    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
+    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
     if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and d1 * d2 < 0 and d3 * d4 < 0:
         return True
     tol = 1e-14 * max(1.0, np.abs(np.concatenate([p1, p2, q1, q2])).max() ** 2)
@@ -56,8 +56,26 @@ def _segments_intersect(p1, p2, q1, q2) -> bool:
     return False
 
 
-def _orient(a, b, c) -> float:
+def orient(a, b, c) -> float:
+    """Twice the signed area of the triangle ``a, b, c`` (> 0 for a left turn)."""
     return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Convex hull ``(h, 2)``, CCW, of points ``(n, 2)`` (Andrew's monotone chain; collinear
+    points dropped)."""
+    points = np.asarray(points, float)
+    pts = points[np.lexsort((points[:, 1], points[:, 0]))]
+
+    def chain(seq):
+        out = []
+        for p in seq:
+            while len(out) >= 2 and orient(out[-2], out[-1], p) <= 0:
+                out.pop()
+            out.append(p)
+        return out[:-1]
+
+    return np.asarray(chain(pts) + chain(pts[::-1]))
 
 
 def _on_segment(a, b, c) -> bool:

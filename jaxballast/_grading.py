@@ -31,7 +31,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
-from ._geometry import chamfer_ccw, interior_angles, validate_polygon
+from ._geometry import chamfer_ccw, convex_hull, interior_angles, validate_polygon
 
 __all__ = ["Grading", "generate_polygons", "sieve_size", "principal_extents"]
 
@@ -222,32 +222,12 @@ def sieve_size(vertices) -> float:
 # --- raw shapes -------------------------------------------------------------------------
 
 
-def _convex_hull(points: np.ndarray) -> np.ndarray:
-    """Convex hull ``(h, 2)``, CCW, of points ``(n, 2)`` (Andrew's monotone chain; collinear
-    points dropped)."""
-    pts = points[np.lexsort((points[:, 1], points[:, 0]))]
-
-    def chain(seq):
-        out = []
-        for p in seq:
-            while len(out) >= 2 and _turn(out[-2], out[-1], p) <= 0:
-                out.pop()
-            out.append(p)
-        return out[:-1]
-
-    return np.asarray(chain(pts) + chain(pts[::-1]))
-
-
-def _turn(a, b, c) -> float:
-    return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-
-
 def _star(rng, n: int, irregularity: float) -> np.ndarray:
     """Convex hull of ``n`` points at sorted, jittered angles and radii about 1."""
     jitter = rng.uniform(-_ANGLE_JITTER, _ANGLE_JITTER, n)
     theta = 2 * np.pi * (np.arange(n) + jitter) / n + rng.uniform(0, 2 * np.pi)
     r = 1.0 + irregularity * rng.uniform(-0.5, 0.5, n)
-    return _convex_hull(np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1))
+    return convex_hull(np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1))
 
 
 def _push_share(v: np.ndarray, centre: np.ndarray) -> np.ndarray:

@@ -24,7 +24,7 @@ from jaxtyping import Array, Float
 
 from ._boundaries import Motion
 from ._config import Capacity, Params, PhysicsConfig, check_param, check_params, concrete_array
-from ._geometry import Shapes, pack_shapes, polygon_area
+from ._geometry import Shapes, convex_hull, orient, pack_shapes, polygon_area
 
 __all__ = ["Scene", "make_scene"]
 
@@ -85,13 +85,7 @@ class Scene(eqx.Module):
         ``moving_boundaries=None`` lets the scene decide again from its motion;
         ``moving_boundaries=False`` on a scene whose boundaries move is an error (change the
         motion with :meth:`with_motion` first)."""
-        names = [f.name for f in dataclasses.fields(PhysicsConfig)]
-        unknown = [k for k in changes if k not in names]
-        if unknown:
-            raise ValueError(
-                f"with_config: PhysicsConfig has no field {', '.join(map(repr, unknown))}; "
-                f"the fields are {', '.join(names)}"
-            )
+        _check_fields("with_config", PhysicsConfig, changes)
         config = dataclasses.replace(self.config, **changes)
         config = _resolve_moving(config, self.motion, "with_config")
         return dataclasses.replace(self, config=config)
@@ -99,13 +93,7 @@ class Scene(eqx.Module):
     def with_params(self, **changes) -> Scene:
         """The same scene with some parameters replaced (values may be traced). Each concrete
         value is checked like :class:`Params` checks it."""
-        names = [f.name for f in dataclasses.fields(Params)]
-        unknown = [k for k in changes if k not in names]
-        if unknown:
-            raise ValueError(
-                f"with_params: Params has no field {', '.join(map(repr, unknown))}; "
-                f"the fields are {', '.join(names)}"
-            )
+        _check_fields("with_params", Params, changes)
         for k, val in changes.items():
             check_param(k, val)
         p = self.params
@@ -155,6 +143,17 @@ def _resolve_moving(config: PhysicsConfig, motion: Motion, where: str) -> Physic
         return dataclasses.replace(config, moving_boundaries=motion.moves() is not False)
     _check_moving(config, motion, where)
     return config
+
+
+def _check_fields(where: str, cls, changes) -> None:
+    """Raise a ``ValueError`` naming the keys of `changes` that are not fields of `cls`."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = [k for k in changes if k not in names]
+    if unknown:
+        raise ValueError(
+            f"{where}: {cls.__name__} has no field {', '.join(map(repr, unknown))}; "
+            f"the fields are {', '.join(names)}"
+        )
 
 
 def make_scene(
@@ -374,7 +373,7 @@ class _Polys:
         it is convex)."""
         if self._hulls is None:
             hulls = [
-                p if c else _convex_hull(p) for p, c in zip(self.polys, self.convex, strict=True)
+                p if c else convex_hull(p) for p, c in zip(self.polys, self.convex, strict=True)
             ]
             count = np.array([len(h) for h in hulls])
             h = np.repeat(np.stack([p[0] for p in hulls])[:, None, :], count.max(), axis=1)
@@ -402,26 +401,6 @@ def _next(v, count):
     return v[np.arange(len(v))[:, None], nxt]
 
 
-def _convex_hull(p: np.ndarray) -> np.ndarray:
-    """CCW convex hull (Andrew's monotone chain) of points ``(n, 2)``."""
-    pts = sorted(map(tuple, p))
-
-    def chain(seq):
-        out = []
-        for q in seq:
-            while len(out) >= 2 and _turn(out[-2], out[-1], q) <= 0:
-                out.pop()
-            out.append(q)
-        return out
-
-    lower, upper = chain(pts), chain(reversed(pts))
-    return np.array(lower[:-1] + upper[:-1], float)
-
-
-def _turn(a, b, c) -> float:
-    return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-
-
 def _triangulate(p: np.ndarray) -> list[list[int]]:
     """Ear-clipping triangulation of a simple CCW polygon: vertex index triples."""
     idx = list(range(len(p)))
@@ -433,11 +412,11 @@ def _triangulate(p: np.ndarray) -> list[list[int]]:
             ear = _find_ear(p, idx, strict=False)
         if ear is None:  # only near-degenerate corners left: cut the most convex one
             m = len(idx)
-            turns = [_turn(p[idx[k - 1]], p[idx[k]], p[idx[(k + 1) % m]]) for k in range(m)]
+            turns = [orient(p[idx[k - 1]], p[idx[k]], p[idx[(k + 1) % m]]) for k in range(m)]
             ear = int(np.argmax(turns))
         m = len(idx)
         tri = [idx[ear - 1], idx[ear], idx[(ear + 1) % m]]
-        if abs(_turn(*p[tri])) > 1e-14 * scale:  # a straight corner adds no triangle
+        if abs(orient(*p[tri])) > 1e-14 * scale:  # a straight corner adds no triangle
             tris.append(tri)
         idx.pop(ear)
     tris.append(idx)
@@ -448,7 +427,7 @@ def _find_ear(p, idx, strict: bool) -> int | None:
     m = len(idx)
     for k in range(m):
         a, b, c = p[idx[k - 1]], p[idx[k]], p[idx[(k + 1) % m]]
-        if _turn(a, b, c) <= 0:
+        if orient(a, b, c) <= 0:
             continue
         others = p[[idx[t] for t in range(m) if t not in ((k - 1) % m, k, (k + 1) % m)]]
         d = np.stack(

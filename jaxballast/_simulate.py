@@ -203,34 +203,63 @@ def solve(
     stops early on overflow, a non-finite state or a solver that cannot go on
     (:data:`~jaxballast.Status` bits); Park's Newton failures are counted and it goes on.
     """
+    run = _prepare(
+        scene, state, duration, dt, solver, n_saves, series, stepsize_controller, dt0,
+        allow_unstable,
+    )  # fmt: skip
+    steps = _max_steps(max_steps, run.duration, run.dt, run.adaptive)
+    dtype = jnp.asarray(state.q).dtype
+    return _solve(
+        scene, state, jnp.asarray(duration, dtype), jnp.asarray(run.step, dtype),
+        run.first_step(dtype), None, solver=run.solver, n_saves=n_saves, series=series,
+        n_columns=run.n_columns, settle=settle, controller=run.controller, max_steps=steps,
+        adjoint=adjoint, progress=progress, adaptive=run.adaptive,
+    )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class _Prepared:
+    """What :func:`solve` and :func:`simulate` settle before a run: the solver, the step
+    (`step` as given, `dt` and `duration` as floats or None when traced), the controller,
+    whether it is adaptive, the first step `dt0` and the bed columns of the series."""
+
+    solver: diffrax.AbstractSolver
+    step: object
+    duration: float | None
+    dt: float | None
+    controller: diffrax.AbstractStepSizeController | None
+    adaptive: bool
+    dt0: object
+    n_columns: int | None
+
+    def first_step(self, dtype):
+        return None if self.dt0 is None else jnp.asarray(self.dt0, dtype)
+
+
+def _prepare(
+    scene, state, duration, dt, solver, n_saves, series, controller, dt0, allow_unstable
+) -> _Prepared:
+    """The checks and defaults :func:`solve` and :func:`simulate` share (concrete values
+    are checked; traced ones pass)."""
     solver = SemiImplicitEuler() if solver is None else solver
     if dt is None:
         dt = stable_step(scene)
     d, h = _check_args(scene, state, duration, dt, n_saves, solver)
     if series and n_saves == 0:
         raise ValueError("series=True needs n_saves >= 1 (the series are saved at those times)")
-    grain = isinstance(solver, GrainSolver)
-    explicit = isinstance(solver, SemiImplicitEuler) and stepsize_controller is None
+    if dt0 is not None and not isinstance(dt0, str):
+        _check_time("dt0", dt0)
+    explicit = isinstance(solver, SemiImplicitEuler) and controller is None
     if explicit and h is not None and not _traced(scene.params):
         _check_step(scene, h, allow_unstable)
-    if stepsize_controller is None and not grain:
-        stepsize_controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
-    adaptive = stepsize_controller is not None and not isinstance(
-        stepsize_controller, diffrax.ConstantStepSize
-    )
-    steps = _max_steps(max_steps, d, h, adaptive)
+    if controller is None and not isinstance(solver, GrainSolver):
+        controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
+    adaptive = controller is not None and not isinstance(controller, diffrax.ConstantStepSize)
     n_columns = None
     if series and getattr(scene, "container", None) is not None:
         n_columns = _m.bed_columns(scene)
-    dtype = jnp.asarray(state.q).dtype
     first = dt if isinstance(dt0, str) else dt0
-    return _solve(
-        scene, state, jnp.asarray(duration, dtype), jnp.asarray(dt, dtype),
-        None if first is None else jnp.asarray(first, dtype), None, solver=solver,
-        n_saves=n_saves, series=series, n_columns=n_columns, settle=settle,
-        controller=stepsize_controller, max_steps=steps, adjoint=adjoint, progress=progress,
-        adaptive=adaptive,
-    )  # fmt: skip
+    return _Prepared(solver, dt, d, h, controller, adaptive, first, n_columns)
 
 
 def save_times(t0, dt, n, n_saves: int):
@@ -442,8 +471,7 @@ def park_solve(scene, state, n_steps: int, dt, *, solver: Park | None = None, **
     dtype = jnp.asarray(state.q).dtype
     duration = jnp.asarray(n_steps, dtype) * jnp.asarray(dt, dtype)
     if kw.get("max_steps") is None:
-        adaptive = kw.get("stepsize_controller") is not None
-        kw["max_steps"] = _bucket(4 * n_steps + 16) if adaptive else _bucket(n_steps + 1)
+        kw["max_steps"] = _max_steps(None, n_steps, 1, kw.get("stepsize_controller") is not None)
     sol = solve(scene, state, duration, dt, solver=Park() if solver is None else solver, **kw)
     return sol, sol.final.contacts
 
@@ -553,38 +581,23 @@ def simulate(
     **Returns:** a :class:`Run` (the scene used, capacities maybe grown; the merged
     :class:`Solution`; the number of buffer retries).
     """
-    solver = SemiImplicitEuler() if solver is None else solver
-    if dt is None:
-        dt = float(stable_step(scene))
-    d, h = _check_args(scene, state, duration, dt, n_saves, solver)
+    run = _prepare(
+        scene, state, duration, dt, solver, n_saves, series, stepsize_controller, dt0,
+        allow_unstable,
+    )  # fmt: skip
+    d, h = run.duration, run.dt
     if d is None or h is None:
         raise TypeError("simulate needs concrete duration and dt (use solve inside jit)")
     if not (isinstance(max_retries, int) and max_retries >= 0):
         raise ValueError(f"max_retries must be an integer >= 0; got {max_retries!r}")
-    if series and n_saves == 0:
-        raise ValueError("series=True needs n_saves >= 1 (the series are saved at those times)")
-    if isinstance(solver, SemiImplicitEuler) and stepsize_controller is None:
-        _check_step(scene, h, allow_unstable)
-    grain = isinstance(solver, GrainSolver)
-    if stepsize_controller is None and not grain:
-        stepsize_controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
-    adaptive = stepsize_controller is not None and not isinstance(
-        stepsize_controller, diffrax.ConstantStepSize
-    )
-    if dt0 is not None and not isinstance(dt0, str):
-        _check_time("dt0", dt0)
     n_total = max(1, round(d / h))
     k = _chunk(scene, chunk_steps)
-    steps = _max_steps(max_steps, k * h, h, adaptive)  # one program for any duration
-    n_columns = None
-    if series and getattr(scene, "container", None) is not None:
-        n_columns = _m.bed_columns(scene)
+    steps = _max_steps(max_steps, k * h, h, run.adaptive)  # one program for any duration
     dtype = jnp.asarray(state.q).dtype
     t0 = float(state.t)
     grid = np.asarray(save_times(jnp.asarray(t0, dtype), jnp.asarray(h, dtype), n_total, n_saves))
     check = bool(check_energy) and _undriven_damped(scene)
     energy = None
-    first = h if isinstance(dt0, str) else dt0
     pieces, retries, done, st = [], 0, 0, state
     bar = _progress_bar(progress, d)
     try:
@@ -595,12 +608,11 @@ def simulate(
             try:
                 sol = _solve(
                     scene, st, jnp.asarray(n * h, dtype), jnp.asarray(h, dtype),
-                    None if first is None else jnp.asarray(first, dtype),
-                    None if ts is None else jnp.asarray(ts, dtype), solver=solver,
-                    n_saves=n_saves, series=series, n_columns=n_columns, settle=settle,
-                    controller=stepsize_controller, max_steps=steps, adjoint=None,
-                    progress=False, adaptive=adaptive, t_origin=jnp.asarray(t0, dtype),
-                    energy=check,
+                    run.first_step(dtype), None if ts is None else jnp.asarray(ts, dtype),
+                    solver=run.solver, n_saves=n_saves, series=series,
+                    n_columns=run.n_columns, settle=settle, controller=run.controller,
+                    max_steps=steps, adjoint=None, progress=False, adaptive=run.adaptive,
+                    t_origin=jnp.asarray(t0, dtype), energy=check,
                 )  # fmt: skip
                 jax.block_until_ready(sol.final.q)
             except KeyboardInterrupt:
@@ -674,33 +686,26 @@ def _raise_on(status: Status, sol: Solution, dt: float, scene: Scene):
 
 
 def _merge(pieces, grid, n_saves: int, series: bool) -> Solution:
-    """One :class:`Solution` from the chunks: each save time comes from the chunk whose
-    interval ``(t_start, t_end]`` holds it; saves past an early stop have ``t = inf``."""
+    """One :class:`Solution` from the chunks: each save time comes from the first chunk whose
+    interval ``(t_start, t_end]`` holds it and that reached it; saves past an early stop
+    have ``t = inf``."""
     last = pieces[-1][2]
-    pick = []
-    for i in range(n_saves):
-        t = grid[i]
-        for t_a, t_b, sol in pieces:
-            if t_a < t <= t_b * (1 + 1e-15) and np.isfinite(np.asarray(sol.ts[i])):
-                pick.append((sol, i))
-                break
-        else:
-            pick.append(None)
+    start = np.array([p[0] for p in pieces])[:, None]
+    end = np.array([p[1] for p in pieces])[:, None]
+    reached = np.stack([np.isfinite(np.asarray(p[2].ts)) for p in pieces])  # (chunks, T)
+    holds = (start < grid[None]) & (grid[None] <= end * (1 + 1e-15)) & reached
+    owner, found = np.argmax(holds, axis=0), np.any(holds, axis=0)
+    saves = np.arange(n_saves)
 
     def gather(get):
-        rows = []
-        template = get(last)
-        missing = lambda a: jnp.full_like(a[0], jnp.inf)  # a save past an early stop
-        for p in pick:
-            if p is None:
-                rows.append(jax.tree_util.tree_map(missing, template))
-            else:
-                rows.append(jax.tree_util.tree_map(lambda a, i=p[1]: a[i], get(p[0])))
-        if not rows:
-            return jax.tree_util.tree_map(lambda a: a[:0], template)
-        return jax.tree_util.tree_map(lambda *r: jnp.stack(r), *rows)
+        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *(get(p[2]) for p in pieces))
 
-    ts = gather(lambda s: s.ts)
+        def pick(a):  # (chunks, T, ...) -> (T, ...), inf where no chunk reached the save
+            keep = found.reshape((-1,) + (1,) * (a.ndim - 2))
+            return jnp.where(keep, a[owner, saves], jnp.inf)
+
+        return jax.tree_util.tree_map(pick, stacked)
+
     stats = {k: sum(int(p[2].stats[k]) for p in pieces) for k in ("accepted", "rejected")}
     stats["result"] = int(last.stats["result"])
     if "energy_end" in last.stats:
@@ -713,7 +718,7 @@ def _merge(pieces, grid, n_saves: int, series: bool) -> Solution:
     for _, _, s in pieces:
         status |= int(s.status)
     return Solution(
-        ts=ts, q=gather(lambda s: s.q), v=gather(lambda s: s.v),
+        ts=gather(lambda s: s.ts), q=gather(lambda s: s.q), v=gather(lambda s: s.v),
         series=gather(lambda s: s.series) if series else {}, final=last.final,
         status=jnp.asarray(status, jnp.int32), settled=last.settled,
         steps=jnp.asarray(sum(int(p[2].steps) for p in pieces)), stats=stats,
@@ -741,7 +746,7 @@ class _Energy:
         g = scene.n_grains
         d = 2.0 * float(np.mean(np.asarray(scene.shapes.radius[:g])))
         weight = float(np.sum(np.asarray(scene.shapes.mass[:g])) * np.max(scene.params.g))
-        kinetic = 0.5 * float(np.sum(np.asarray(_mass_diag(scene)) * np.asarray(state.v) ** 2))
+        kinetic = float(kinetic_energy(scene, state.v))
         self.slack = 0.05 * d * max(weight, 1e-300) + 0.05 * kinetic + 1e-12
 
     def check(self, state: State, e: float):
@@ -751,11 +756,6 @@ class _Energy:
                 f"{self.start:.6g} to {e:.6g} J/m by t = {float(state.t):.6g} s: the run has "
                 "left its stable regime (lower dt, or use Park)"
             )
-
-
-def _mass_diag(scene: Scene):
-    g = scene.n_grains
-    return np.stack([np.asarray(scene.shapes.mass[:g])] * 2 + [scene.shapes.inertia[:g]], 1)
 
 
 def _mechanical_energy(scene: Scene, state: State):

@@ -27,9 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import _dynamics
 from . import _metrics as m
 from ._contacts import update_contacts
-from ._dynamics import all_bodies, mass_matrix, observe
+from ._dynamics import all_bodies, observe
 from ._forces import ContactForces, body_loads
 from ._state import Observed, State
 
@@ -141,7 +142,7 @@ settlement = m.settlement
 
 def kinetic_energy(scene, state: State) -> Float[Array, ""]:
     """Kinetic energy of the grains (J/m)."""
-    return 0.5 * jnp.sum(mass_matrix(scene) * state.v**2)
+    return _dynamics.kinetic_energy(scene, state.v)
 
 
 def potential_energy(scene, state: State) -> Float[Array, ""]:
