@@ -242,7 +242,7 @@ def iteration_parts(scene, solver, kin, st, h, n, repeats) -> dict:
     from jaxballast.integrators._park import _history, _increment, park_residual
 
     def detect(kin, st, h):
-        hist = _history(kin.q, kin.v, st, h, solver.method, solver.depth_mask)
+        hist = _history(kin.q, kin.v, st, h, solver.method)
         q_all, _ = all_bodies(scene, h, hist.q_pred, kin.v)
         return detect_contacts(scene, q_all, st.contacts)[0], hist
 

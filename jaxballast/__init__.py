@@ -53,6 +53,7 @@ from ._state import SimulationError as SimulationError
 from ._state import Solution as Solution
 from ._state import State as State
 from ._state import Status as Status
+from ._timestep import accurate_step as accurate_step
 from .integrators import GrainSolver as GrainSolver
 from .integrators import Park as Park
 from .integrators import ParkState as ParkState
@@ -75,5 +76,5 @@ __all__ = [
     "generate_polygons", "initial_state", "load", "load_series", "make_scene",
     "mass_properties", "metrics", "pack_shapes", "park_solve", "park_state",
     "reference_simulate", "reference_solve", "save", "save_series", "sieve_size", "simulate",
-    "solve", "stable_step", "validate_polygon", "world_vertices",
+    "solve", "stable_step", "accurate_step", "validate_polygon", "world_vertices",
 ]  # fmt: skip

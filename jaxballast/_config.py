@@ -24,6 +24,7 @@ from jaxtyping import Array, Float
 
 FrictionLaw = Literal["none", "stick_slip", "regularized"]
 NarrowPhase = Literal["zone", "convex"]
+EdgeChoice = Literal["exit", "nearest"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +49,13 @@ class PhysicsConfig:
       that starts at 0).
     - `narrow_phase`: ``"zone"`` (the sensitivity-zone method, convex and non-convex grains) or
       ``"convex"`` (inside iff every edge depth >= 0, depth = the smallest, no zone cap).
+    - `edge_choice`: which edge of the other body a penetrating vertex is behind.
+      ``"exit"`` (the default): the edge through which the vertex's own two edges leave the
+      other body first, so a corner of an overlap between aligned or nearly aligned faces is
+      pushed along the faces' normal, not sideways; where neither edge leaves through an
+      edge of the band, the nearest zone. ``"nearest"``: the paper's rule, the shallowest
+      zone holding the vertex (``"convex"``: the smallest depth). See
+      :mod:`jaxballast._narrowphase`.
     - `entry_test`: the paper's extra test that the vertex's outer bisector crosses the edge it
       is found behind (drops false hits next to the reflex corners of non-convex grains). Off by
       default: it also drops real corner contacts (a vertex that slides in sideways), and in
@@ -61,6 +69,7 @@ class PhysicsConfig:
     friction: FrictionLaw = "stick_slip"
     moving_boundaries: bool | None = None
     narrow_phase: NarrowPhase = "zone"
+    edge_choice: EdgeChoice = "exit"
     entry_test: bool = False
     onset_ramp: bool = False
 
@@ -73,6 +82,10 @@ class PhysicsConfig:
         if self.narrow_phase not in ("zone", "convex"):
             raise ValueError(
                 f"PhysicsConfig.narrow_phase must be 'zone' or 'convex'; got {self.narrow_phase!r}"
+            )
+        if self.edge_choice not in ("exit", "nearest"):
+            raise ValueError(
+                f"PhysicsConfig.edge_choice must be 'exit' or 'nearest'; got {self.edge_choice!r}"
             )
         for name in ("gravity", "damping", "clip_tension", "entry_test", "onset_ramp"):
             value = getattr(self, name)
@@ -103,7 +116,12 @@ class Capacity:
       (a vertex inside the other body's bounding box); ``None``: the same as `contacts`.
       Read it through :attr:`candidate_capacity`.
     - `skin`: extra distance (m) added to the pair cutoff so the list stays valid while grains
-      move; it is rebuilt once any grain has moved more than ``skin / 2``.
+      move; it is rebuilt once any grain has moved more than ``(skin - gap) / 2``.
+    - `gap`: approach distance (m), ``0 <= gap < skin``: a vertex outside another body but
+      within `gap` of its boundary is listed as an approaching contact (no force until it
+      touches), so an implicit step whose contact list is fixed at its predictor still sees
+      a contact that begins during the step, and the friction history and edge of a contact
+      are there from its first instant.
     """
 
     pairs: int = 1024
@@ -111,6 +129,7 @@ class Capacity:
     skin: float = 0.005
     contacts: int = 2048
     candidates: int | None = None
+    gap: float = 1e-4
 
     def __post_init__(self):
         for name in ("pairs", "cell", "contacts", "candidates"):
@@ -121,6 +140,11 @@ class Capacity:
                 raise ValueError(f"Capacity.{name} must be an integer >= 1; got {value!r}")
         if not (math.isfinite(self.skin) and self.skin > 0):
             raise ValueError(f"Capacity.skin must be a finite length > 0 (m); got {self.skin!r}")
+        if not (math.isfinite(self.gap) and 0.0 <= self.gap < self.skin):
+            raise ValueError(
+                f"Capacity.gap must be a length in [0, skin) = [0, {self.skin!r}) m; "
+                f"got {self.gap!r}"
+            )
 
     @property
     def candidate_capacity(self) -> int:

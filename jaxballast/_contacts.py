@@ -133,11 +133,12 @@ def _remap(
 
 
 def refresh_pairs(scene: Scene, q: Float[Array, "grains 3"], cs: ContactState) -> ContactState:
-    """Rebuild the neighbour list once any grain has moved more than ``skin / 2``.
+    """Rebuild the neighbour list once any grain has moved more than ``(skin - gap) / 2``: a
+    pair left out is then still farther apart than its radii plus the approach gap.
 
     Bounding circles sit at the centroids, so rotation never invalidates the list."""
     moved = jnp.max(jnp.sum((q[:, :2] - cs.q_ref[:, :2]) ** 2, axis=1))
-    need = moved > (0.5 * scene.capacity.skin) ** 2
+    need = moved > (0.5 * (scene.capacity.skin - scene.capacity.gap)) ** 2
 
     def rebuild(cs):
         new = _build_pairs(scene, q)
@@ -166,7 +167,8 @@ def all_pairs(scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState):
     c = q_all[:g, None, :2]  # (G, 1, 2), against (1, B, 2) boxes: rows grain-major
     reach = (shapes.radius[:g] + scene.capacity.skin)[:, None, None]
     near = jnp.all((c + reach >= lo[None]) & (c - reach <= hi[None]), axis=-1).reshape(-1)
-    idx = jnp.concatenate([cs.pairs.idx, jnp.stack([grains, bounds], 1)])
+    gb = jnp.stack([grains, bounds], 1).astype(cs.pairs.idx.dtype)
+    idx = jnp.concatenate([cs.pairs.idx, gb])
     return idx, jnp.concatenate([cs.pairs.mask, near])
 
 
@@ -174,10 +176,11 @@ def _candidates(scene: Scene, world: WorldShapes, cs: ContactState, mask) -> Boo
     """:func:`vertex_candidates` of the rows of :func:`all_pairs` (``mask`` its mask): the
     grain-boundary rows by broadcasting every grain against every boundary, without gathers."""
     g, nb = scene.n_grains, scene.n_boundaries
-    gg = vertex_candidates(world, cs.pairs.idx, cs.pairs.mask)
+    gap = scene.capacity.gap
+    gg = vertex_candidates(world, cs.pairs.idx, cs.pairs.mask, gap)
     if nb == 0:
         return gg
-    lo, hi = bounding_boxes(world)
+    lo, hi = bounding_boxes(world, gap)
     p, valid = world.p, world.vmask
 
     def in_box(x, lo, hi):
@@ -220,7 +223,9 @@ def detect(
     cand_in = cand_slot < n_slots
     pair, direction, vertex = _split_slot(jnp.minimum(cand_slot, n_slots - 1), nv)
     owner, other = idx[pair, direction], idx[pair, 1 - direction]
-    hits = candidate_hits(world, owner, other, vertex, cand_in, scene.config)
+    hits = candidate_hits(
+        world, owner, other, vertex, cand_in, scene.config, scene.capacity.gap, direction == 0
+    )
     n_cand = cand_slot.shape[0]
     row = _nonzero(hits.active, scene.capacity.contacts)
     in_list = row < n_cand
@@ -233,6 +238,7 @@ def detect(
     found = ContactList(
         body_a=idx[pair, direction], body_b=idx[pair, 1 - direction], vertex=vertex,
         edge=edge, mask=in_list, xi=xi, pair=jnp.where(in_list, pair, -1), slot=slot,
+        touching=in_list & (hits.depth[r] > 0.0),
     )  # fmt: skip
     flags = _contact_flags(cs.flags, hits, jnp.sum(cand))
     return found, eqx.tree_at(lambda c: c.flags, cs, flags)

@@ -118,6 +118,12 @@ class ContactList(eqx.Module):
     - `pair` ``(C,)``: row of the contact's body pair in the pair list (entries of one pair
       are adjacent: the list is sorted by slot).
     - `slot` ``(C,)``: the flat history slot (``n_slots`` for empty entries).
+    - `touching` ``(C,)``: the vertex penetrated where the list was made. A listed contact
+      that did not (an approaching one, within ``capacity.gap``) acts only while
+      ``Delta > 0``; a touching one acts by the force law wherever the list is evaluated (an
+      implicit step keeps its list through the Newton iteration, and the clipped law
+      ``max(0, c Delta + mu dDelta)`` switches it off continuously). ``None``: every listed
+      contact is touching.
     """
 
     body_a: Int[Array, " C"]
@@ -128,6 +134,7 @@ class ContactList(eqx.Module):
     xi: Float[Array, " C"]
     pair: Int[Array, " C"]
     slot: Int[Array, " C"]
+    touching: Bool[Array, " C"] | None = None
 
     def with_mask(self, mask: Bool[Array, " C"]) -> ContactList:
         """The same list with another mask (e.g. only the contacts with ``Delta > 0``)."""
@@ -172,7 +179,12 @@ def contact_forces(
     h: Float[Array, ""],
 ) -> ContactForces:
     """Evaluate every contact of a compact list (vmapped) for body poses ``q`` and
-    velocities ``v`` ``(bodies, 3)``; ``h`` is the step (s) used by the stick law."""
+    velocities ``v`` ``(bodies, 3)``; ``h`` is the step (s) used by the stick law.
+
+    Which listed contacts act: see :attr:`ContactList.touching` (an approaching contact,
+    listed before it touches, has no force and no stick displacement until it does; with
+    unclipped tension a contact acts only while ``Delta > 0``). The returned `mask` holds
+    the acting ones."""
     c = contacts
     body_a, body_b, mask = c.body_a, c.body_b, c.mask
     kin = jax.vmap(contact_kinematics)(
@@ -186,6 +198,9 @@ def contact_forces(
     )
     delta, ddelta, point, n, t, v_t = kin
     m_star = 1.0 / (shapes.inv_mass[body_a] + shapes.inv_mass[body_b])
+    if c.touching is not None or not config.clip_tension:  # see ContactList.touching
+        held = c.touching if c.touching is not None and config.clip_tension else False
+        mask = mask & ((delta > 0.0) | held)
     lam = jnp.where(mask, normal_force(delta, ddelta, m_star, params, config), 0.0)
     force = lam[:, None] * n
     f_t = jnp.zeros_like(lam)

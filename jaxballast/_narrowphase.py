@@ -130,44 +130,130 @@ def _inside(x, p, e, length, vmask):
     return (jnp.sum(hits, axis=1) % 2) == 1
 
 
-def vertex_hits(wa: WorldShapes, wb: WorldShapes, config: PhysicsConfig) -> VertexHits:
-    """Vertices of one body (A, tables ``(V, ...)``) against the edges of another (B).
+def vertex_hits(
+    wa: WorldShapes,
+    wb: WorldShapes,
+    config: PhysicsConfig,
+    gap: float = 0.0,
+    on_boundary: bool = True,
+) -> VertexHits:
+    """Vertices of one body (A, tables ``(V, ...)``) against the edges of another (B);
+    vertices outside B but within `gap` (m) of its boundary are listed as approaching. A
+    vertex on B's boundary (within the rounding tolerance) counts as inside when
+    `on_boundary` (the first body of a pair), as neither inside nor approaching otherwise.
 
     Returns a :class:`VertexHits` of shape ``(V,)``.
     """
-    one = lambda x, b_a, valid_a: _vertex_hit(x, b_a, valid_a, wb, config)
-    return jax.vmap(one)(wa.p, wa.b, wa.vmask)
+
+    def one(x, b_a, e_a, valid_a):
+        return _vertex_hit(x, b_a, e_a, valid_a, wb, config, gap, on_boundary)
+
+    return jax.vmap(one)(wa.p, wa.b, wa.e, wa.vmask)
 
 
-def _vertex_hit(x, b_a, valid_a, wb: WorldShapes, config: PhysicsConfig) -> VertexHits:
-    """One vertex ``x (2,)`` of A, with its outer bisector ``b_a (2,)`` and validity, against
-    the ``V`` edges of B (tables ``(V, ...)``). Returns a :class:`VertexHits` of scalars."""
+# Geometric tolerance as a fraction of each edge's length: a vertex this close to B's
+# boundary counts as on it (inside), so a configuration of exactly collinear faces does not
+# depend on how the rounding of its world coordinates falls.
+_ON_EDGE = 1e-9
+
+
+def _rays(b_a, e_a):
+    """The two directions ``(2, 2)`` along A's edges away from its vertex: the outgoing
+    edge ``e_a`` and the reverse of the incoming one, which is ``e_a``'s reflection about
+    the outer bisector ``b_a`` (``b_a`` bisects the two outward normals)."""
+    n = jnp.stack([e_a[1], -e_a[0]])  # outward normal of the outgoing edge
+    n_prev = 2.0 * jnp.dot(b_a, n) * b_a - n
+    e_prev = jnp.stack([-n_prev[1], n_prev[0]])
+    return jnp.stack([e_a, -e_prev])
+
+
+def _exit_edge(depth, t, wb: WorldShapes, band, rays, tol):
+    """The edge of B through which A's boundary leaves B first, walking from the vertex
+    along A's two edges (``rays (2, 2)``), among the edges where ``band``; and whether there
+    is one. ``depth``, ``t`` ``(V,)`` are the vertex's edge depth and along-edge coordinate.
+
+    A ray ``x + s u`` leaves B through edge k where ``n_k . u > 0`` at
+    ``s = Delta_k / (n_k . u)``, crossing it at ``t_k + s e_k . u``, which must lie on the
+    edge."""
+    n_dot = -(rays[:, None, 0] * wb.nu[None, :, 0] + rays[:, None, 1] * wb.nu[None, :, 1])
+    e_dot = rays[:, None, 0] * wb.e[None, :, 0] + rays[:, None, 1] * wb.e[None, :, 1]
+    leaves = n_dot > 1e-12
+    s = depth[None, :] / jnp.where(leaves, n_dot, 1.0)
+    t_cross = t[None, :] + s * e_dot
+    on_edge = (t_cross >= -tol[None, :]) & (t_cross <= wb.length[None, :] + tol[None, :])
+    ok = band[None, :] & leaves & on_edge & (s >= -tol[None, :])
+    first = jnp.min(jnp.where(ok, s, jnp.inf), axis=0)  # (V,) nearest exit through each edge
+    edge = jnp.argmin(first)
+    return edge, jnp.isfinite(first[edge])
+
+
+def _vertex_hit(
+    x,
+    b_a,
+    e_a,
+    valid_a,
+    wb: WorldShapes,
+    config: PhysicsConfig,
+    gap: float = 0.0,
+    on_boundary=True,
+) -> VertexHits:
+    """One vertex ``x (2,)`` of A, with its outer bisector ``b_a (2,)``, its outgoing edge
+    direction ``e_a (2,)`` and validity, against the ``V`` edges of B (tables ``(V, ...)``);
+    `on_boundary` (bool): whether a vertex on B's boundary counts as inside.
+    Returns a :class:`VertexHits` of scalars (see the module notes for the rules)."""
     d = x[None, :] - wb.p  # (V, 2) from each edge start of B
     depth = _dot(wb.nu, d)
-    valid = valid_a & wb.vmask
-    if config.narrow_phase == "convex":
-        inside = jnp.all(jnp.where(wb.vmask, depth >= 0.0, True))
-        masked = jnp.where(valid, depth, jnp.inf)
-        edge = jnp.argmin(masked)
-        active = inside & valid_a
-        delta = jnp.where(active, masked[edge], 0.0)
-        edge = jnp.where(active, edge, 0).astype(jnp.int32)
-        return VertexHits(active, edge, delta, jnp.zeros_like(delta), jnp.zeros_like(active))
     t = _dot(wb.e, d)
-    start_ok = jnp.where(wb.convex, _cross(wb.b, d) >= 0.0, t >= 0.0)
-    d_end = d - wb.length[:, None] * wb.e
-    end_ok = jnp.where(wb.convex_next, _cross(d_end, wb.b_next) >= 0.0, t <= wb.length)
-    inside = _inside(x[None, :], wb.p, wb.e, wb.length, wb.vmask)[0]
-    in_zone = valid & (depth >= 0.0) & (depth <= wb.depth) & start_ok & end_ok
-    zone = in_zone & inside
+    valid = valid_a & wb.vmask
+    tol = _ON_EDGE * wb.length
+    off = t - jnp.clip(t, 0.0, wb.length)  # along-edge distance past the edge's ends
+    dist2 = jnp.where(valid, depth**2 + off**2, jnp.inf)  # squared distance to each edge
+    touching = jnp.any(dist2 <= tol**2)  # on B's boundary, up to rounding
+    if config.narrow_phase == "convex":
+        within = jnp.all(jnp.where(wb.vmask, depth >= 0.0, True))
+        cap = jnp.full_like(depth, jnp.inf)
+    else:
+        within = _inside(x[None, :], wb.p, wb.e, wb.length, wb.vmask)[0]
+        cap = wb.depth
+    inside = valid_a & jnp.where(touching, on_boundary, within)
+    band = valid & (depth >= -tol) & (depth <= cap)
+    # the paper's rule: of the zones holding the vertex, the shallowest (convex: min depth)
+    if config.narrow_phase == "convex":
+        zone = band
+    else:
+        start_ok = jnp.where(wb.convex, _cross(wb.b, d) >= 0.0, t >= 0.0)
+        d_end = d - wb.length[:, None] * wb.e
+        end_ok = jnp.where(wb.convex_next, _cross(d_end, wb.b_next) >= 0.0, t <= wb.length)
+        zone = band & start_ok & end_ok
+    # deep: inside but beyond every zone, before the entry test (which only drops hits)
+    unreached = ~jnp.any(zone) if config.edge_choice == "nearest" else ~jnp.any(band)
     if config.entry_test:
-        zone = zone & _entry_ok(b_a[None, :], wb.e, wb.nu, d, wb.length)
-    masked = jnp.where(zone, depth, jnp.inf)
-    edge = jnp.argmin(masked)
-    active = jnp.any(zone)
-    delta = jnp.where(active, masked[edge], 0.0)
-    ratio = jnp.where(active, delta / jnp.maximum(wb.depth[edge], 1e-300), 0.0)
-    deep = valid_a & ~jnp.any(in_zone) & inside
+        entered = _entry_ok(b_a[None, :], wb.e, wb.nu, d, wb.length)
+        band, zone = band & entered, zone & entered
+    nearest = jnp.argmin(jnp.where(zone, depth, jnp.inf))
+    in_zone = jnp.any(zone)
+    if config.edge_choice == "exit":
+        exit_edge, has_exit = _exit_edge(depth, t, wb, band, _rays(b_a, e_a), tol)
+        edge = jnp.where(has_exit, exit_edge, nearest)
+        found = has_exit | in_zone
+    else:
+        edge, found = nearest, in_zone
+    penetrating = inside & found
+    # approaching: outside B within `gap` of an edge, listed behind the nearest edge (its
+    # distance past the edge's ends counted twice, so at a corner the edge that the vertex
+    # faces wins), at its negative depth
+    score = jnp.where(valid & (depth <= tol), jnp.abs(depth) + 2.0 * jnp.abs(off), jnp.inf)
+    near_edge = jnp.argmin(score)
+    near = (jnp.min(dist2) <= gap**2) & jnp.isfinite(score[near_edge])
+    approaching = ~inside & ~touching & valid_a & near
+    edge = jnp.where(penetrating, edge, near_edge)
+    active = penetrating | approaching
+    delta = jnp.where(active, depth[edge], 0.0)
+    if config.narrow_phase == "convex":
+        ratio = jnp.zeros_like(delta)  # no zone cap
+    else:
+        ratio = jnp.where(penetrating, jnp.maximum(delta, 0.0) / wb.depth[edge], 0.0)
+    deep = inside & unreached
     return VertexHits(active, jnp.where(active, edge, 0).astype(jnp.int32), delta, ratio, deep)
 
 
@@ -181,7 +267,11 @@ def _entry_ok(b_a, e, nu, d, length):
 
 
 def pair_hits(
-    world: WorldShapes, idx: Int[Array, "P 2"], mask: Bool[Array, " P"], config: PhysicsConfig
+    world: WorldShapes,
+    idx: Int[Array, "P 2"],
+    mask: Bool[Array, " P"],
+    config: PhysicsConfig,
+    gap: float = 0.0,
 ) -> VertexHits:
     """Both directions for every pair: vertices of ``idx[:, 0]`` in ``idx[:, 1]`` (direction 0)
     and vertices of ``idx[:, 1]`` in ``idx[:, 0]`` (direction 1).
@@ -191,8 +281,8 @@ def pair_hits(
 
     def one(i, j):
         wi, wj = _take(world, i), _take(world, j)
-        h0 = vertex_hits(wi, wj, config)
-        h1 = vertex_hits(wj, wi, config)
+        h0 = vertex_hits(wi, wj, config, gap, True)
+        h1 = vertex_hits(wj, wi, config, gap, False)
         return jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), h0, h1)
 
     return jax.vmap(one)(idx[:, 0], idx[:, 1]).masked(mask[:, None, None])
@@ -205,23 +295,25 @@ def pair_hits(
 _BOX_MARGIN = 1e-3
 
 
-def bounding_boxes(world: WorldShapes) -> tuple[Float[Array, "bodies 2"], Float[Array, "bodies 2"]]:
+def bounding_boxes(
+    world: WorldShapes, gap: float = 0.0
+) -> tuple[Float[Array, "bodies 2"], Float[Array, "bodies 2"]]:
     """World axis-aligned box ``(lo, hi)`` (m) of every body's valid vertices, grown by
-    ``_BOX_MARGIN`` of its larger side."""
+    ``_BOX_MARGIN`` of its larger side and by `gap` (m)."""
     valid = world.vmask[..., None]
     lo = jnp.min(jnp.where(valid, world.p, jnp.inf), axis=1)
     hi = jnp.max(jnp.where(valid, world.p, -jnp.inf), axis=1)
-    grow = _BOX_MARGIN * jnp.max(hi - lo, axis=1, keepdims=True)
+    grow = _BOX_MARGIN * jnp.max(hi - lo, axis=1, keepdims=True) + gap
     return lo - grow, hi + grow
 
 
 def vertex_candidates(
-    world: WorldShapes, idx: Int[Array, "P 2"], mask: Bool[Array, " P"]
+    world: WorldShapes, idx: Int[Array, "P 2"], mask: Bool[Array, " P"], gap: float = 0.0
 ) -> Bool[Array, "P 2 V"]:
     """Slots of :func:`pair_hits` that can be active or deep: valid vertices of ``idx[p, d]``
     inside the grown box of ``idx[p, 1 - d]`` (rows with ``mask`` False: none). Every other
-    slot of :func:`pair_hits` is all zeros."""
-    lo, hi = bounding_boxes(world)
+    slot of :func:`pair_hits` (with the same `gap`) is all zeros."""
+    lo, hi = bounding_boxes(world, gap)
     x, y = world.p[..., 0], world.p[..., 1]
     other = idx[:, ::-1]
 
@@ -239,21 +331,28 @@ def candidate_hits(
     vertex: Int[Array, " K"],
     valid: Bool[Array, " K"],
     config: PhysicsConfig,
+    gap: float = 0.0,
+    first: Bool[Array, " K"] | None = None,
 ) -> VertexHits:
     """Vertex ``vertex[k]`` of body ``owner[k]`` against the edges of body ``other[k]``, for a
     compact list of candidate slots: the same numbers :func:`pair_hits` gives those slots.
 
     Returns :class:`VertexHits` of shape ``(K,)``; rows with ``valid`` False are inactive."""
     table = _edge_table(world)
+    first = jnp.ones_like(valid) if first is None else first
 
     def block(args):
-        owner, other, vertex, valid = args
-        x, b_a = world.p[owner, vertex], world.b[owner, vertex]
+        owner, other, vertex, valid, first = args
+        x, b_a, e_a = world.p[owner, vertex], world.b[owner, vertex], world.e[owner, vertex]
         valid_a = world.vmask[owner, vertex] & valid
-        one = lambda x, b_a, ok, rows: _vertex_hit(x, b_a, ok, _from_table(rows), config)
-        return jax.vmap(one)(x, b_a, valid_a, table[other])  # one gather of (k, V, 15) rows
 
-    return _in_blocks(block, (owner, other, vertex, valid)).masked(valid)
+        def one(x, b_a, e_a, ok, rows, first):
+            return _vertex_hit(x, b_a, e_a, ok, _from_table(rows), config, gap, first)
+
+        rows = table[other]  # one gather of (k, V, 15) rows
+        return jax.vmap(one)(x, b_a, e_a, valid_a, rows, first)
+
+    return _in_blocks(block, (owner, other, vertex, valid, first)).masked(valid)
 
 
 def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 15"]:

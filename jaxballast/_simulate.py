@@ -313,12 +313,12 @@ def _solve(
         progress_meter=meter,
     )
     out = _solution(scene, solver, sol, n_saves, series, adaptive, grain)
-    if energy:  # for simulate's check, inside the same program
-        stats = dict(
-            out.stats, energy_start=_mechanical_energy(scene, state),
-            energy_end=_mechanical_energy(scene, out.final),
-        )  # fmt: skip
-        out = eqx.tree_at(lambda s: s.stats, out, stats)
+    if energy:  # simulate's check, inside the same program
+        start, end = _mechanical_energy(scene, state), _mechanical_energy(scene, out.final)
+        stats = dict(out.stats, energy_start=start, energy_end=end)
+        grew = end > start + _energy_slack(scene, state)
+        status = out.status | jnp.where(grew, int(Status.UNSTABLE), 0).astype(out.status.dtype)
+        out = eqx.tree_at(lambda s: (s.stats, s.status), out, (stats, status))
     return out
 
 
@@ -597,7 +597,8 @@ def simulate(
     t0 = float(state.t)
     grid = np.asarray(save_times(jnp.asarray(t0, dtype), jnp.asarray(h, dtype), n_total, n_saves))
     check = bool(check_energy) and _undriven_damped(scene)
-    energy = None
+    slack = float(_energy_slack(scene, state)) if check else 0.0
+    e0 = 0.0
     pieces, retries, done, st = [], 0, 0, state
     bar = _progress_bar(progress, d)
     try:
@@ -624,15 +625,17 @@ def simulate(
                 scene, st = _grow(scene, st, sol.final.flags)
                 retries += 1
                 continue
+            if check and Status.UNSTABLE not in status:  # also across chunks: from the start
+                e0 = e0 if pieces else float(sol.stats["energy_start"])
+                if float(sol.stats["energy_end"]) > e0 + slack:
+                    status = status | Status.UNSTABLE
+                    sol = eqx.tree_at(lambda s: s.stats, sol, dict(sol.stats, energy_start=e0))
             _raise_on(status, sol, h, scene)
             pieces.append((float(st.t), chunk_t1, sol))
             done += n
             st = sol.final
             if bar is not None:
                 bar.update(float(st.t) - bar.n - t0)
-            if check:
-                energy = energy or _Energy(scene, state, float(sol.stats["energy_start"]))
-                energy.check(st, float(sol.stats["energy_end"]))
             if bool(sol.settled):
                 break
     finally:
@@ -682,6 +685,18 @@ def _raise_on(status: Status, sol: Solution, dt: float, scene: Scene):
     if Status.STEPS in status:
         raise SimulationError(
             f"the solve reached max_steps at t = {float(sol.final.t):.6g} s; raise max_steps"
+        )
+    if Status.UNSTABLE in status:
+        deep = int(np.max(sol.final.flags.deep))
+        why = (
+            f"{deep} vertices were found deeper than their sensitivity zone (no force holds them)"
+            if deep
+            else "the mechanical energy of this damped, undriven scene grew from "
+            f"{float(sol.stats['energy_start']):.6g} to {float(sol.stats['energy_end']):.6g} J/m"
+        )
+        raise SimulationError(
+            f"the run left its stable regime before t = {float(sol.final.t):.6g} s: {why}; "
+            f"lower dt (now {dt:g} s; jb.accurate_step), use solver=Park(), or lower k_c"
         )
 
 
@@ -737,25 +752,14 @@ def _undriven_damped(scene: Scene) -> bool:
     return bool(scene.config.damping) and not bool(scene.config.moving_boundaries)
 
 
-class _Energy:
-    """The mechanical energy check of :func:`simulate` (kinetic + gravitational + elastic
-    must not grow in a damped scene without moving boundaries)."""
-
-    def __init__(self, scene: Scene, state: State, start: float):
-        self.start = start
-        g = scene.n_grains
-        d = 2.0 * float(np.mean(np.asarray(scene.shapes.radius[:g])))
-        weight = float(np.sum(np.asarray(scene.shapes.mass[:g])) * np.max(scene.params.g))
-        kinetic = float(kinetic_energy(scene, state.v))
-        self.slack = 0.05 * d * max(weight, 1e-300) + 0.05 * kinetic + 1e-12
-
-    def check(self, state: State, e: float):
-        if e > self.start + self.slack:
-            raise SimulationError(
-                f"the mechanical energy of this damped, undriven scene grew from "
-                f"{self.start:.6g} to {e:.6g} J/m by t = {float(state.t):.6g} s: the run has "
-                "left its stable regime (lower dt, or use Park)"
-            )
+def _energy_slack(scene: Scene, state: State) -> Float[Array, ""]:
+    """How much the mechanical energy (J/m) of a damped, undriven scene may grow over a run
+    from `state` before it counts as unstable: lifting the bed by 5 % of a mean grain size,
+    plus 5 % of the starting kinetic energy (the elastic energy's discretisation)."""
+    g = scene.n_grains
+    d = 2.0 * jnp.mean(scene.shapes.radius[:g])
+    weight = jnp.sum(scene.shapes.mass[:g]) * jnp.max(scene.params.g)
+    return 0.05 * d * jnp.maximum(weight, 1e-300) + 0.05 * kinetic_energy(scene, state.v) + 1e-12
 
 
 def _mechanical_energy(scene: Scene, state: State):
@@ -795,14 +799,8 @@ def _grow(scene: Scene, state: State, flags: Flags) -> tuple[Scene, State]:
 
 
 def _report_depth(flags: Flags, warn_depth: float):
-    ratio, deep = float(np.max(flags.max_ratio)), int(np.max(flags.deep))
-    if deep > 0:
-        warnings.warn(
-            f"{deep} vertices were found deeper than their sensitivity zone (no force there); "
-            "raise k_c, lower dt or raise zone_fraction",
-            stacklevel=3,
-        )
-    elif ratio > warn_depth:
+    ratio = float(np.max(flags.max_ratio))  # a vertex beyond its zone has raised UNSTABLE
+    if ratio > warn_depth:
         warnings.warn(
             f"the deepest contact reached {ratio:.2f} of its zone depth (warn at {warn_depth})",
             stacklevel=3,

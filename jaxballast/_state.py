@@ -38,6 +38,10 @@ class Status(enum.IntFlag):
     - ``SOLVER``: an adaptive solve did not reach its end (``max_steps`` or step-size
       underflow).
     - ``STEPS``: a fixed-step solve hit ``max_steps`` before its end time.
+    - ``UNSTABLE``: the run left its stable regime: a vertex was found deeper inside another
+      body than its sensitivity zone (no force holds it there), or, where a solve checks it
+      (:func:`~jaxballast.simulate`), the mechanical energy of a damped scene without moving
+      boundaries grew. The solve goes on; ``simulate`` raises.
 
     Inside jit a status is an ``int32`` array of these bits (:attr:`Solution.status`);
     :meth:`of` turns a concrete one into a :class:`Status`.
@@ -49,6 +53,7 @@ class Status(enum.IntFlag):
     NEWTON = 4
     SOLVER = 8
     STEPS = 16
+    UNSTABLE = 32
 
     @classmethod
     def of(cls, code) -> Status:

@@ -38,6 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._timestep import DEFAULT_ACCURACY
+
 __all__ = ["main", "build_parser", "OUTPUTS", "MAX_STEPS"]
 
 OUTPUTS = ("fill.png", "series.png", "metrics.json", "state.npz")
@@ -97,6 +99,12 @@ def _add_fill_args(p: argparse.ArgumentParser):
     prec.add_argument(
         "--float32", dest="float64", action="store_false",
         help="compute in float32 (faster, less accurate)",
+    )  # fmt: skip
+    p.add_argument(
+        "--accuracy", type=_accuracy, default=DEFAULT_ACCURACY, metavar="TOL|stable",
+        help="relative error allowed in an impact's restitution and energy, which sets the "
+        f"time step (default {DEFAULT_ACCURACY:g}; smaller is slower); 'stable': the "
+        "largest stable step, fastest, with restitution far below the force law's",
     )  # fmt: skip
     p.add_argument(
         "--color", choices=("force", "speed"), default="force",
@@ -168,13 +176,13 @@ def run_fill(args: argparse.Namespace) -> int:
     with jax.enable_x64(args.float64):
         try:
             scene, state, box = _build_fill(args)
-            dt = _time_step(scene)
+            dt = _time_step(scene, args.accuracy)
         except ValueError as err:  # a parameter the library refuses
             return _refuse(f"{err} (nothing was written)")
         problem = _check_duration(args, dt)
         if problem:
             return _refuse(problem)
-        result = _simulate_fill(args, scene, state, box)
+        result = _simulate_fill(args, scene, state, box, dt)
         _print_metrics(result["metrics"])
         try:
             _write_outputs(args.out, result, args.overwrite)
@@ -260,11 +268,26 @@ def _build_fill(args):
     return fill_scene(FillSpec(n_grains=args.n, seed=args.seed), params)
 
 
-def _time_step(scene) -> float:
-    """The time step (s) the run will use: the one :func:`~jaxballast.scenes.fill` picks."""
-    from . import stable_step
+def _accuracy(text: str):
+    """``--accuracy``: a tolerance in (0, 1) or ``stable``."""
+    if text == "stable":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (0.0 < value < 1.0):
+        raise argparse.ArgumentTypeError(
+            f"must be a number in (0, 1) or 'stable'; got {text!r}"
+        ) from None
+    return value
 
-    return float(stable_step(scene))
+
+def _time_step(scene, accuracy) -> float:
+    """The time step (s) the run will use: the one :func:`~jaxballast.scenes.fill` picks."""
+    from ._timestep import step_for
+
+    return step_for(scene, accuracy)
 
 
 def _at_least(x: float) -> str:
@@ -296,16 +319,18 @@ def _check_duration(args, dt: float) -> str | None:
 # The run
 
 
-def _simulate_fill(args, scene, state, box) -> dict:
+def _simulate_fill(args, scene, state, box, dt) -> dict:
     from .scenes import fill
 
     start = time.perf_counter()
-    run = fill(scene, state, t_max=args.t_max, n_saves=50, progress=args.progress, series=True)
+    run = fill(
+        scene, state, t_max=args.t_max, dt=dt, n_saves=50, progress=args.progress, series=True
+    )
     jax.block_until_ready(run.final.q)
     wall = time.perf_counter() - start
     metrics = _headline(run, state, wall)
     series = _series(run, state)
-    config = _run_config(args, run)
+    config = _run_config(args, run, dt)
     return dict(run=run, metrics=metrics, series=series, config=config, color=args.color)
 
 
@@ -362,7 +387,7 @@ def _series(run, initial) -> dict[str, np.ndarray]:
     return out
 
 
-def _run_config(args, run) -> dict:
+def _run_config(args, run, dt: float) -> dict:
     from . import metrics
 
     scene = run.scene
@@ -374,6 +399,8 @@ def _run_config(args, run) -> dict:
         "k_c_rad_per_s": args.k_c,
         "beta": args.beta,
         "friction": args.friction,
+        "accuracy": args.accuracy,
+        "dt_s": dt,
         "dtype": str(run.final.q.dtype),
         "physics": dataclasses.asdict(scene.config),
         "capacity": dataclasses.asdict(scene.capacity),

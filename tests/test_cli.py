@@ -16,6 +16,7 @@ import pytest
 
 import jaxballast as jb
 from jaxballast import _io, cli
+from jaxballast._timestep import DEFAULT_ACCURACY
 
 TINY = ["fill", "--n", "4", "--t-max", "0.05", "--no-progress"]
 
@@ -54,6 +55,10 @@ def test_fill_writes_all_outputs(tiny_run):
     assert m["grains"] == 4 and m["steps"] > 0
     assert m["model_time_s"] == pytest.approx(0.05, rel=1e-3)
     assert doc["config"]["dtype"] == "float64" and doc["config"]["n_grains"] == 4
+    # the step is the accurate one of the default --accuracy, recorded with it
+    assert doc["config"]["accuracy"] == DEFAULT_ACCURACY
+    assert doc["config"]["dt_s"] == pytest.approx(_tiny_step(), rel=1e-12)
+    assert m["steps"] == round(0.05 / doc["config"]["dt_s"])
     scene, state = _io.load(out / "state.npz")
     assert scene.n_grains == 4 and float(state.t) == m["model_time_s"]
     series = _io.load_series(out / "state.npz")
@@ -97,6 +102,8 @@ def test_refuses_if_any_output_exists(tmp_path, capsys):
         (["--friction", "x"], "--friction", "[0, 10]"),
         (["--seed", "-3"], "--seed", "[0,"),
         (["--float32", "--float64"], "--float64", "not allowed"),
+        (["--accuracy", "0"], "--accuracy", "(0, 1) or 'stable'"),
+        (["--accuracy", "fast"], "--accuracy", "(0, 1) or 'stable'"),
     ],
 )
 def test_bad_arguments(tmp_path, capsys, args, option, hint):
@@ -124,6 +131,9 @@ def test_defaults_and_precision_flags():
     assert str(args.out) == "runs/fill"
     assert parse("--float32").float64 is False and parse("--float64").float64 is True
     assert parse("--no-progress").progress is False
+    assert args.accuracy == DEFAULT_ACCURACY == 0.1
+    assert parse("--accuracy", "stable").accuracy == "stable"
+    assert parse("--accuracy", "0.02").accuracy == 0.02
 
 
 # --------------------------------------------------------------------------------------------
@@ -217,7 +227,7 @@ def _tiny_step() -> float:
     from jaxballast.scenes import FillSpec, fill_scene
 
     scene, _, _ = fill_scene(FillSpec(n_grains=4, seed=0))
-    return float(jb.stable_step(scene))
+    return jb.accurate_step(scene, 0.1)  # the default --accuracy
 
 
 def test_t_max_below_one_step(tmp_path, capsys, no_run):

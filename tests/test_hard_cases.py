@@ -595,20 +595,46 @@ def _hits_jit(scene, q):
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="collinear side edges: the shallowest-zone rule picks "
-    "the side edge at depth 0 (see the module notes)",
-)
-def test_aligned_squares_hold_each_other():
-    """Two equal squares stacked with collinear sides: the top one's bottom-left vertex lies
-    exactly on the lower one's left edge line, so of its zones the side edge (depth 0) is
-    the shallowest and wins over the top edge (depth d); the right vertices are outside by
-    the half-open crossing test. No force results at any overlap: the top square sinks
-    into the lower one (it sank 4.4 mm in the vibrated bed before this was found)."""
-    d = 1e-3
-    low = np.array([[0.03, 0.0], [0.07, 0.0], [0.07, 0.04], [0.03, 0.04]])
-    scene, q0 = jb.make_scene([low, low + np.array([0.0, 0.04 - d])], [])
-    hits = pair_hits(to_world(scene.shapes, q0), jnp.array([[1, 0]]), jnp.ones(1, bool),
-                     scene.config)  # fmt: skip
-    assert float(jnp.max(hits.depth)) == pytest.approx(d, rel=1e-9)
+def _stack(x, w, h, n, offsets=None, turn=0):
+    """``n`` w x h rectangles stacked on y = 0 at centre x, touching exactly, each shifted
+    sideways by ``offsets[i]`` (m), with its vertex list started ``turn + i`` places on."""
+    out = []
+    for i in range(n):
+        dx = 0.0 if offsets is None else offsets[i]
+        r = _rect(x - w / 2 + dx, i * h, x + w / 2 + dx, (i + 1) * h)
+        out.append(np.roll(r, turn + i, axis=0))
+    return out
+
+
+def test_aligned_stacks_stay_at_rest_on_the_weight():
+    """Stacks with collinear side faces (10 squares; 5 lying rectangles; 4 standing ones
+    shifted sideways by 0.1-3 um, less than and more than their static overlap; 2 squares
+    listed from another vertex) start touching at rest: after 0.15 s (β = 0.9) every grain
+    is still at rest where it was, sunk by about the static overlap (``n g / (2 k_c^2)``
+    per layer below it), and the floor carries the total weight. (Before the exit rule, the
+    corners of an aligned overlap were found behind the side faces at depth 0 and a stack
+    sank through itself.)"""
+    polys = (
+        _stack(0.1, 0.04, 0.04, 10)
+        + _stack(0.3, 0.06, 0.03, 5, turn=1)
+        + _stack(0.45, 0.02, 0.05, 4, offsets=[0.0, 1e-7, -3e-6, 2e-6])
+        + _stack(0.6, 0.04, 0.04, 2, turn=3)
+    )
+    floor = [_rect(-0.1, -0.05, 0.8, 0.0)]
+    scene, q0 = jb.make_scene(polys, floor, allow_overlap=True)
+    sol = jb.solve(scene, jb.initial_state(scene, q0), 0.15, 5e-5)
+    assert int(sol.status) == 0, jb.Status.of(sol.status).describe()
+    q, v = np.asarray(sol.final.q), np.asarray(sol.final.v)
+    assert np.max(np.abs(v[:, :2])) < 1e-4 and np.max(np.abs(v[:, 2])) < 1e-3, v
+    np.testing.assert_allclose(q[:, 0], np.asarray(q0)[:, 0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(q[:, 2], np.asarray(q0)[:, 2], rtol=0, atol=1e-5)
+    # static overlaps: two contacts per interface, c = m* k_c^2 (m* = m/2 between equal
+    # grains, m on the floor): the floor sinks n g / (2 k_c^2), the interface above grain
+    # j - 1 carries n - j grains and sinks (n - j) g / k_c^2
+    g_k2 = 9.81 / float(scene.params.k_c) ** 2
+    expected = [g_k2 * (n / 2 + sum(n - j for j in range(1, i + 1)))
+                for n in (10, 5, 4, 2) for i in range(n)]  # fmt: skip
+    np.testing.assert_allclose(np.asarray(q0)[:, 1] - q[:, 1], expected, rtol=0.02)
+    reaction = np.asarray(jb.metrics.boundary_reactions(scene, sol.final))
+    weight = float(np.sum(np.asarray(scene.shapes.mass[: scene.n_grains]))) * 9.81
+    assert -reaction[0, 1] == pytest.approx(weight, rel=1e-3)  # the force on the floor

@@ -29,9 +29,10 @@ pytestmark = pytest.mark.usefixtures("strict_promotion")  # conftest.py: float64
 
 V = 16  # vertex capacity of every batch: one compiled evaluation per (bodies, pairs, config)
 TOL = 1e-12  # m
-ZONE = PhysicsConfig(entry_test=False)  # the zone test alone
-ENTRY = PhysicsConfig(entry_test=True)  # zone test + entry test
-CONVEX = PhysicsConfig(narrow_phase="convex")
+ZONE = PhysicsConfig(edge_choice="nearest")  # the paper's zone test alone
+ENTRY = PhysicsConfig(edge_choice="nearest", entry_test=True)  # zone test + entry test
+CONVEX = PhysicsConfig(narrow_phase="convex", edge_choice="nearest")
+EXIT = PhysicsConfig()  # the default: the edge through which the vertex's edges leave B first
 N_PAIRS = 240  # random pairs per batch: 120 convex-convex, 120 with a non-convex B
 
 
@@ -203,6 +204,84 @@ def _compare_with_oracle(batch, hits, q=None):
 
 
 # --- random pairs against shapely ---------------------------------------------------------------
+
+
+def _first_exits(x, a_poly, b_poly):
+    """Per vertex ``x[i]`` of A: the point where A's boundary, walked from the vertex along
+    either of its two edges (as rays), first meets B's boundary (shapely), and its distance."""
+    shp = to_shapely(b_poly).exterior
+    n = len(a_poly)
+    out, dist = np.full((len(x), 2), np.nan), np.full(len(x), np.inf)
+    for i, xi in enumerate(x):
+        for nb in (a_poly[(i + 1) % n], a_poly[i - 1]):
+            u = (nb - xi) / np.linalg.norm(nb - xi)
+            cut = shapely.LineString([xi, xi + 10.0 * u]).intersection(shp)
+            for g in getattr(cut, "geoms", [cut]):
+                if g.is_empty:
+                    continue
+                for c in np.asarray(g.coords):
+                    s = float(np.dot(c - xi, u))
+                    if 1e-13 < s < dist[i]:
+                        out[i], dist[i] = c, s
+    return out, dist
+
+
+def _check_exits(h, x, a_poly, b_poly, zone_depth, fails, tally):
+    """The default rule in one direction: every shallow inside vertex acts; its edge holds
+    the first exit point of A's boundary (when that edge is within its zone depth), and
+    ``Delta`` is the distance to that edge's line, >= 0."""
+    n = len(x)
+    act, edge, depth = h.active[:n], h.edge[:n], h.depth[:n]
+    inside, dist, seg, nearest, _ = _oracle(x, b_poly)
+    shallow = inside & (dist <= 0.5 * zone_depth[nearest])
+    point, _ = _first_exits(x, a_poly, b_poly)
+    for i in np.flatnonzero(shallow):
+        if not act[i]:
+            fails.append(("shallow inside vertex missed", i))
+            continue
+        k = int(edge[i])
+        p, e, _, nu = _inward(b_poly, k)
+        if abs(depth[i] - float(np.dot(nu, x[i] - p))) > TOL or depth[i] < -TOL:
+            fails.append(("depth is not the distance to the edge's line", i, depth[i]))
+        exit_seg, _ = _segment_distances(point[i][None], b_poly)
+        k_exit = int(np.argmin(exit_seg[0]))
+        p_x, _, _, nu_x = _inward(b_poly, k_exit)
+        if float(np.dot(nu_x, x[i] - p_x)) <= zone_depth[k_exit]:
+            tally["exits"] += 1
+            if exit_seg[0, k] > 1e-9:
+                fails.append(("edge does not hold the first exit", i, k, k_exit))
+    tally["shallow"] += int(shallow.sum())
+    tally["outside active"] += int((~inside & act & (depth > TOL)).sum())
+
+
+def _compare_exits(batch, hits, q=None):
+    polys = batch.world_polygons(q)
+    depth = np.asarray(batch.shapes.depth)
+    fails, tally = [], {"shallow": 0, "exits": 0, "outside active": 0}
+    for i, (ia, ib) in enumerate(np.asarray(batch.idx)):
+        for d, (own, other) in enumerate(((ia, ib), (ib, ia))):
+            h = jax.tree_util.tree_map(lambda a, i=i, d=d: a[i, d], hits)
+            before = len(fails)
+            _check_exits(h, polys[own], polys[own], polys[other],
+                         depth[other, : len(polys[other])], fails, tally)  # fmt: skip
+            fails[before:] = [(i, d, *f) for f in fails[before:]]
+    return fails, tally
+
+
+@pytest.mark.parametrize("turn", [0.0, 2.1], ids=["as_built", "turned"])
+def test_exit_rule_on_random_shallow_pairs_matches_shapely(turn):
+    """The default rule on the random shallow pairs, as built and with every pair turned
+    about the origin: each shallow inside vertex acts, behind the edge of B where its own
+    edges first leave B (shapely's ray intersections), at Delta = its distance to that edge's
+    line (>= 0); no vertex outside B has a positive depth."""
+    batch = _shallow_batch()
+    q = np.asarray(batch.q)
+    rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    q = jnp.asarray(np.concatenate([q[:, :2] @ rot.T, q[:, 2:] + turn], axis=1))
+    fails, tally = _compare_exits(batch, batch.hits(EXIT, q), q)
+    assert not fails, fails[:5]
+    assert tally["shallow"] >= 150 and tally["exits"] >= 0.9 * tally["shallow"], tally
+    assert tally["outside active"] == 0, tally
 
 
 def test_shallow_penetrations_match_shapely():
@@ -469,26 +548,39 @@ def test_parallel_faces(half, centre_x, count):
         assert not h.deep.any()
 
 
-def test_aligned_equal_faces_meet_only_at_zero_depth():
-    """Documented degenerate case: equal, exactly aligned squares overlapping by s. Each body's
-    corners that reach into the other lie exactly on its side edges, so the half-open crossing
-    rule keeps one corner per direction, found behind the side edge at Delta = 0: no force.
-
-    Shifted sideways by eps < s, the two corners are nearer the side edges than the facing
-    edges: Delta = eps behind the side edges (a sideways force only, none against the overlap
-    s), and the entry test drops them (the corners point down/up, not through a side edge), so
-    nothing resists the overlap. Limitation of the vertex method (nearest edge, not minimum
-    translation), reported, not fixed."""
+def test_aligned_equal_faces_with_the_paper_rule_meet_at_zero_depth():
+    """The paper's rule (``edge_choice="nearest"``) on equal, exactly aligned squares
+    overlapping by s: the corners of the first body that reach into the other lie on its side
+    edges (on the boundary: they count in the pair's first direction only), nearest the side
+    edges at Delta = 0: no force. Shifted sideways by eps < s, the two corners inside are
+    nearer the side edges than the facing edges: Delta = eps, a sideways force only."""
     s, eps = 2.0**-8, 2.0**-20
     h, _ = _pair(_square(H, (0.0, 2 * H - s)), _square(H), ZONE)
-    assert tuple(h.active.sum(axis=1)) == (1, 1)
+    assert tuple(h.active.sum(axis=1)) == (2, 0)
     np.testing.assert_array_equal(h.depth, 0.0)
     h, _ = _pair(_square(H, (eps, 2 * H - s)), _square(H), ZONE)
     assert tuple(h.active.sum(axis=1)) == (1, 1)
     np.testing.assert_array_equal(h.depth[h.active], eps)
     assert h.edge[0][h.active[0]].tolist() == [3] and h.edge[1][h.active[1]].tolist() == [1]
-    h, _ = _pair(_square(H, (eps, 2 * H - s)), _square(H), ENTRY)
-    assert not h.active.any() and not h.deep.any()
+
+
+@pytest.mark.parametrize("turn", [0.0, 0.3, 1.0, 2.5])
+@pytest.mark.parametrize("shift", [0.0, 2.0**-30, 2.0**-20, -(2.0**-20)])
+def test_aligned_equal_faces_push_along_their_normal(turn, shift):
+    """The default rule on the same squares, shifted sideways by ``shift`` (0 to below the
+    overlap s) and the pair turned about the origin: two corners act, one at each end of the
+    overlap, each at Delta = s behind the facing edge (B's top edge, A's bottom edge), so the
+    faces' normal carries the overlap whatever the rounding of the turned coordinates."""
+    s = 2.0**-8
+    rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    a = _square(H, (shift, 2 * H - s)) @ rot.T
+    b = _square(H) @ rot.T
+    h, _ = _pair(a, b, EXIT, exact=turn == 0.0)
+    assert int(h.active.sum()) == 2, h.active
+    np.testing.assert_allclose(h.depth[h.active], s, rtol=1e-9)
+    facing = {(0, 2), (1, 0)}  # A's vertices behind B's top edge, B's behind A's bottom edge
+    for direction, vertex in zip(*np.nonzero(h.active), strict=True):
+        assert (int(direction), int(h.edge[direction, vertex])) in facing
 
 
 def test_deeper_than_the_zone_is_flagged():

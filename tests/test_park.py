@@ -84,7 +84,7 @@ def _one_step(solver, scene, y: Kin, state: ParkState, t0, dt):
 @eqx.filter_jit
 def _one_step_jit(solver, scene, y: Kin, state: ParkState, t0, dt):
     y1, _, _, state1, _ = solver.step(None, t0, t0 + dt, y, scene, state, False)
-    hist = _history(y.q, y.v, state, dt, "park", solver.depth_mask)
+    hist = _history(y.q, y.v, state, dt, "park")
     q_all, _ = all_bodies(scene, t0 + dt, hist.q_pred, y.v)
     fc, _ = detect(scene, q_all, state.contacts)
     r = park_residual(scene, fc, t0 + dt, y1.q, hist)[0]

@@ -32,11 +32,14 @@ class GrainSolver(diffrax.AbstractSolver):
 
 def step_status(scene, cs: ContactState, q1, v1, previous, extra=None):
     """The float-carried status after a step: ``previous`` with ``OVERFLOW`` when a buffer
-    was too small, ``NONFINITE`` when ``q1`` or ``v1`` is not finite, and the int bits
-    ``extra`` (e.g. ``NEWTON``) raised."""
+    was too small, ``NONFINITE`` when ``q1`` or ``v1`` is not finite, ``UNSTABLE`` once a
+    vertex has been found deeper than its zone, and the int bits ``extra`` (e.g.
+    ``NEWTON``) raised."""
     finite = jnp.all(jnp.isfinite(q1)) & jnp.all(jnp.isfinite(v1))
-    code = jnp.where(overflowed(scene, cs.flags), int(Status.OVERFLOW), 0) | jnp.where(
-        finite, 0, int(Status.NONFINITE)
+    code = (
+        jnp.where(overflowed(scene, cs.flags), int(Status.OVERFLOW), 0)
+        | jnp.where(finite, 0, int(Status.NONFINITE))
+        | jnp.where(cs.flags.deep > 0, int(Status.UNSTABLE), 0)
     )
     if extra is not None:
         code = code | extra

@@ -18,9 +18,11 @@ fast (contact) modes.
 
 - **Topology frozen per step** at the predictor ``q^P = 3 q_n - 3 q_{n-1} + q_{n-2}``: the
   compact contact list (pairs, vertex to edge assignment, friction history ``xi_n``) is
-  detected once; iterations update the depth, its rate, which contacts act (with clipped
-  tension a listed contact acts while ``max(0, c Delta + mu dDelta) > 0``, a continuous
-  law; with ``depth_mask`` or unclipped tension only while ``Delta > 0``) and the stick/slip
+  detected once (it includes the approaching contacts, vertices within ``capacity.gap``
+  of touching, so a contact that begins during the step is in it); iterations update the
+  depth, its rate, which contacts act (one that penetrated at the predictor acts while
+  ``max(0, c Delta + mu dDelta) > 0``, a continuous law; an approaching one only while
+  ``Delta > 0``; with unclipped tension any only while ``Delta > 0``) and the stick/slip
   return map. The new ``xi`` (from the last residual evaluation) is stored in the contact
   slots after the iteration, as :func:`update_contacts` does.
 - **Newton** ``q <- q - G^{-1} R`` with the full residual and, by `jacobian`: ``"block"``
@@ -74,7 +76,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._contacts import ContactState, commit, detect, init_contacts
 from .._dynamics import accelerations, all_bodies, fresh_loads, loads, mass_matrix, observe
-from .._forces import ContactForces, ContactList, body_loads, contact_forces, depth
+from .._forces import ContactForces, ContactList, body_loads, contact_forces
 from .._scene import Scene
 from .._state import Kin, Status
 from ._base import GrainSolver, step_status
@@ -138,19 +140,6 @@ class ParkState(eqx.Module):
 # --- the contact list of a step -------------------------------------------------------------
 
 
-def _acting(scene: Scene, fc: ContactList, q_all, depth_mask: bool) -> ContactList:
-    """The list with the contacts that may act: all listed ones (the clipped law ``max(0,
-    c Delta + mu dDelta)`` switches them off, continuously), or those with ``Delta > 0``
-    when `depth_mask` or when tension is not clipped."""
-    if not (depth_mask or scene.config.clip_tension is False):
-        return fc
-    sh = scene.shapes
-    rho_a, rho_b = sh.rho[fc.body_a, fc.vertex], sh.rho[fc.body_b, fc.edge]
-    one = lambda qa, qb, ra, rb, eb: depth(qa, qb, ra, rb, eb)[0]
-    d = jax.vmap(one)(q_all[fc.body_a], q_all[fc.body_b], rho_a, rho_b, sh.e[fc.body_b, fc.edge])
-    return fc.with_mask(fc.mask & (d > 0.0))
-
-
 # --- Park's formulas ----------------------------------------------------------------------
 
 
@@ -165,7 +154,6 @@ class _History(eqx.Module):
     v_pred: Float[Array, "grains 3"] | None = None
     a1: float = eqx.field(static=True, default=A1)
     a0: float = eqx.field(static=True, default=A0)
-    depth_mask: bool = eqx.field(static=True, default=False)
 
     def velocity(self, q):
         return (self.a1 / self.h) * q + self.hq
@@ -181,15 +169,14 @@ def _known_part(y0, y1, y2, h, method: Method):
     return -(15.0 * y0 - 6.0 * y1 + y2) / (6.0 * h)
 
 
-def _history(q0, v0, st: ParkState, h, method: Method = "park", depth_mask=False) -> _History:
+def _history(q0, v0, st: ParkState, h, method: Method = "park") -> _History:
     """The known part of a step of ``h`` (s) from ``(q0, v0)`` and the history of ``st``
     (spaced at ``h``: resample it first, :func:`resample_history`)."""
     hq = _known_part(q0, st.q1, st.q2, h, method)
     hv = _known_part(v0, st.v1, st.v2, h, method)
     pred = lambda y0, y1, y2: 3.0 * y0 - 3.0 * y1 + y2
     return _History(
-        hq, hv, pred(q0, st.q1, st.q2), h, pred(v0, st.v1, st.v2), _A1[method], _A0[method],
-        depth_mask,
+        hq, hv, pred(q0, st.q1, st.q2), h, pred(v0, st.v1, st.v2), _A1[method], _A0[method]
     )  # fmt: skip
 
 
@@ -227,8 +214,6 @@ def park_residual(scene: Scene, fc: ContactList, t1, q, hist: _History):
     """``R(q) = M a(q) - F(q, v(q), t1)`` ``(grains, 3)`` (N, N, N m per m) on the step's
     contact list, the contact forces and the boundary reactions."""
     v = hist.velocity(q)
-    if hist.depth_mask or not scene.config.clip_tension:
-        fc = _acting(scene, fc, all_bodies(scene, t1, q, v)[0], True)
     load, cf, reactions = loads(scene, t1, q, v, fc, hist.h)
     return mass_matrix(scene) * hist.acceleration(q) - load, cf, reactions
 
@@ -260,7 +245,7 @@ def _contact_blocks(scene: Scene, fc: ContactList, q_all, v_all, h):
         i0, i1 = jnp.zeros(1, jnp.int32), jnp.ones(1, jnp.int32)
         single = ContactList(
             i0, i1, col(c.vertex), col(c.edge), col(c.mask), col(c.xi), col(c.pair),
-            col(c.slot),
+            col(c.slot), None if c.touching is None else col(c.touching),
         )  # fmt: skip
 
         def load(q2, v2):
@@ -283,7 +268,6 @@ def block_matrix(scene: Scene, fc: ContactList, t1, q, hist: _History):
     """Per-grain blocks ``G_i = M_i a0/h^2 - (a1/h) C_ii - K_ii`` ``(grains, 3, 3)`` (the
     method's ``a1``, ``a0`` from `hist`)."""
     q_all, v_all = all_bodies(scene, t1, q, hist.velocity(q))
-    fc = _acting(scene, fc, q_all, hist.depth_mask)
     k, c = _contact_blocks(scene, fc, q_all, v_all, hist.h)
     g = scene.n_grains
     m = jax.vmap(jnp.diag)(mass_matrix(scene)) * (hist.a0 / hist.h**2)
@@ -379,11 +363,7 @@ class Park(GrainSolver):
     ``lax.scan`` (masked after convergence) so reverse-mode gradients work, instead of a
     ``lax.while_loop``; `refresh`: ``"step"`` (default) builds the iteration matrix at the
     predictor and the first iterate (and again after a slow iteration), ``"iteration"`` at
-    every iterate;
-    `depth_mask`: a listed contact acts only while ``Delta > 0`` (always so when tension is
-    not clipped). Off by default: the dashpot makes the force jump from 0 to ``mu dDelta``
-    at ``Delta = 0`` and Newton then cycles between the two sides; without the mask the
-    clipped law ``max(0, c Delta + mu dDelta)`` is continuous.
+    every iterate.
 
     **Fields** (traced): `atol` (m, default 1e-7) and `rtol` (1e-7), the scale of the Newton
     stop test's norm (not the step controller's tolerances).
@@ -397,7 +377,6 @@ class Park(GrainSolver):
     rtol: Float[Array, ""] = eqx.field(default=1e-7, converter=jnp.asarray)
     unroll: bool = eqx.field(static=True, default=False)
     refresh: Refresh = eqx.field(static=True, default="step")
-    depth_mask: bool = eqx.field(static=True, default=False)
 
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
@@ -450,7 +429,7 @@ class Park(GrainSolver):
         scene = args
         h = t1 - t0
         st = _respaced(y0.q, y0.v, solver_state, h)
-        hist = _history(y0.q, y0.v, st, h, self.method, self.depth_mask)
+        hist = _history(y0.q, y0.v, st, h, self.method)
         q_all, _ = all_bodies(scene, t1, hist.q_pred, y0.v)
         fc, cs = detect(scene, q_all, st.contacts)
         it = self._iterate(scene, fc, t1, hist)

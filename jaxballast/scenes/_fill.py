@@ -12,8 +12,9 @@ from .._boundaries import box_polygons
 from .._config import Capacity, Params, PhysicsConfig
 from .._grading import Grading, generate_polygons
 from .._scene import Scene, default_capacity, make_scene
-from .._simulate import initial_state, simulate, stable_step
+from .._simulate import initial_state, simulate
 from .._state import Run, Settle
+from .._timestep import DEFAULT_ACCURACY, step_for
 
 __all__ = ["FillSpec", "place_above", "fill_scene", "fill"]
 
@@ -112,13 +113,17 @@ def fill(
     n_saves: int = 50,
     progress: bool = False,
     series: bool = False,
+    accuracy: float | str = DEFAULT_ACCURACY,
 ) -> Run:
     """Drop the grains under gravity until they settle or ``t_max`` (s).
 
     Settled means a kinetic energy below that of every grain moving at ``settle_speed``
-    (m/s). ``dt`` defaults to :func:`stable_step` for the scene. With `series`, the metric
-    series of :func:`jaxballast.solve` are saved at the ``n_saves`` times."""
-    dt = float(stable_step(scene)) if dt is None else dt
+    (m/s). ``dt`` defaults to :func:`~jaxballast.accurate_step` for the scene at
+    `accuracy` (relative error of an impact's restitution and energy; ``"stable"``: the
+    stable step, :func:`~jaxballast.stable_step`, fastest and least accurate). With
+    `series`, the metric series of :func:`jaxballast.solve` are saved at the ``n_saves``
+    times."""
+    dt = step_for(scene, accuracy) if dt is None else dt
     mass = float(np.asarray(scene.shapes.mass[: scene.n_grains]).sum())
     settle = Settle(kinetic_energy=0.5 * mass * settle_speed**2, min_time=0.1)
     return simulate(
