@@ -41,9 +41,15 @@ def test_one_grain_settles_on_the_floor():
     assert -1e-3 < y_min < 1e-4  # resting on the floor at y = 0, a tiny elastic overlap
 
 
-def test_twenty_grains_settle_into_a_bed():
+@pytest.fixture(scope="module")
+def twenty():
+    """Twenty grains filled at the default accuracy: ``(scene, state, box, run)``."""
     scene, state, box = fill_scene(FillSpec(n_grains=20, seed=2))
-    run = fill(scene, state, t_max=2.0, n_saves=10)
+    return scene, state, box, fill(scene, state, t_max=2.0, n_saves=10)
+
+
+def test_twenty_grains_settle_into_a_bed(twenty):
+    scene, state, box, run = twenty
     sol = run.solution
     assert bool(sol.settled) and float(sol.final.t) < 2.0
     q = np.asarray(sol.final.q)
@@ -66,3 +72,66 @@ def _all_v(run):
     import jax.numpy as jnp
 
     return jnp.concatenate([run.final.v, jnp.zeros_like(run.scene.motion.pose0)])
+
+
+def _polygons(scene, q_all):
+    """World polygons of every body of `scene` at poses `q_all` (grains, then boundaries)."""
+    pts = np.asarray(jb.world_vertices(scene.shapes, q_all))
+    return [pts[i, :c] for i, c in enumerate(np.asarray(scene.shapes.count))]
+
+
+def _block_on(grains, walls, params, x0, x1, thickness=0.03):
+    """A block from ``x0`` to ``x1`` (m) released flat 1 mm above `grains`, filled until it
+    and the grains rest: ``(scene, q0, run)``; the block is the last grain."""
+    top = max(float(p[:, 1].max()) for p in grains)
+    y0, y1 = top + 1e-3, top + 1e-3 + thickness
+    block = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    scene, q0 = jb.make_scene(grains + [block], walls, params=params, allow_overlap=True)
+    return scene, q0, fill(scene, jb.initial_state(scene, q0), t_max=0.6, n_saves=0)
+
+
+def test_a_block_does_not_sink_into_a_random_bed(twenty):
+    """A free rigid block (a sleeper-like body, half the box wide, 3 cm thick) released 1 mm
+    above the settled random bed comes to rest on its grains (it may tilt: the surface is
+    two grains deep and uneven): no grain is inside it beyond contact depths (1 mm^2 of
+    overlap), it stays above the floor by more than a grain size, and no vertex passes its
+    zone (simulate raises otherwise)."""
+    scene, _, box, run = twenty
+    polys = _polygons(run.scene, _all_q(run))
+    grains, walls = polys[: scene.n_grains], polys[scene.n_grains :]
+    width = box[2] - box[0]
+    bed, _, out = _block_on(grains, walls, scene.params, 0.25 * width, 0.75 * width)
+    assert int(out.solution.status) == 0 and bool(out.solution.settled)
+    final = [shapely.Polygon(p) for p in _polygons(out.scene, _all_q(out))]
+    block = final[scene.n_grains]
+    assert max(block.intersection(g).area for g in final[: scene.n_grains]) < 1e-6
+    assert block.bounds[1] > float(jb.metrics.mean_grain_size(bed))
+
+
+def test_a_block_rests_flat_on_a_layer_of_grains():
+    """Six hexagons side by side on the floor, each turned by up to 0.02 rad (their top faces
+    nearly aligned with each other and with the block), settled; a block half the box wide
+    released flat 1 mm above them lands on their top faces and rests there: it tilts by
+    less than 0.01 rad (the tops differ by ~0.3 mm over its 18 cm) and its underside stays
+    within 0.2 mm of the lowest top it covers."""
+    rng = np.random.default_rng(5)
+    width, r = 0.36, 0.025
+    base = np.stack([np.cos(np.arange(6) * np.pi / 3), np.sin(np.arange(6) * np.pi / 3)], 1)
+    grains = []
+    for k in range(6):
+        a = rng.uniform(-0.02, 0.02)
+        p = r * base @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+        grains.append(p + np.array([0.03 + k * 0.06, -p[:, 1].min()]))
+    walls = jb.box_polygons(width, 0.3, 0.02)
+    layer, q0 = jb.make_scene(grains, walls, allow_overlap=True)
+    settled = fill(layer, jb.initial_state(layer, q0), t_max=0.6, n_saves=0)
+    grains = _polygons(settled.scene, _all_q(settled))[:6]
+    x0, x1 = 0.25 * width, 0.75 * width
+    bed, _, out = _block_on(grains, walls, layer.params, x0, x1)
+    assert int(out.solution.status) == 0
+    q = np.asarray(out.final.q)
+    assert abs(q[-1, 2]) < 0.01, q[-1]
+    final = _polygons(out.scene, _all_q(out))
+    under = [p for p in final[:6] if p[:, 0].max() > x0 and p[:, 0].min() < x1]
+    lowest_top = min(float(p[:, 1].max()) for p in under)
+    assert float(final[6][:, 1].min()) > lowest_top - 2e-4

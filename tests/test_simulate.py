@@ -268,6 +268,20 @@ def test_non_finite_state_is_reported_by_status_and_raised():
         jb.simulate(scene, state, N1 * DT, DT)
 
 
+def test_a_vertex_deeper_than_its_zone_is_reported_by_status_and_raised():
+    """Soft contacts (k_c = 100 rad/s) and a grain thrown down at 5 m/s onto the one below:
+    it sinks ~5 cm, past its sensitivity zone (~3 mm): the solve goes on with UNSTABLE
+    raised, and simulate raises naming the deep vertices."""
+    scene, q0 = scene_of(pile(5), k_c=100.0)
+    state = jb.initial_state(scene, q0, jnp.zeros_like(q0).at[3, 1].set(-5.0))
+    sol = run(scene, state, N1)
+    status = Status.of(sol.status)
+    assert Status.UNSTABLE in status and not (status & jb.HARD), status.describe()
+    assert int(sol.steps) == N1 and int(sol.final.flags.deep) > 0
+    with pytest.raises(jb.SimulationError, match="stable regime.*deeper than their"):
+        jb.simulate(scene, state, N1 * DT, DT)
+
+
 @contextlib.contextmanager
 def no_solve(monkeypatch):
     """Make any call of ``solve`` from ``simulate`` fail: errors must come before work."""
