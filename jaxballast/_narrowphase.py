@@ -12,11 +12,38 @@ For a vertex ``x`` of body A and edge ``k`` of body B (world frame, ``d = x - p_
   (``nu_k . b^A > 0``) and crosses the edge inside ``0 <= t <= l_k``.
 
 A vertex counts only when it is inside B (crossing-number test), so a zone that reaches
-past the far side of a thin body cannot pick up outside points. Of the zones a vertex is in,
-the shallowest wins (ties: the first edge), so a vertex on a
-bisector is never counted twice. The ``"convex"`` variant takes a vertex as inside when every
-edge depth is ``>= 0`` and reports the smallest (no zone cap). Everything is vmapped over
-pairs, both directions and all vertices; an ordered pair (A, B) costs one ``(V, V)`` table.
+past the far side of a thin body cannot pick up outside points. The ``"convex"`` variant
+takes a vertex as inside when every edge depth is ``>= 0`` (no zone cap).
+
+**Which edge** (``PhysicsConfig.edge_choice``):
+
+- ``"exit"`` (default): walk from the vertex along A's two edges (as rays ``x + s u``); the
+  edge of B through which the first of them leaves B (``n_k . u > 0`` at
+  ``s = Delta_k / (n_k . u)``, the crossing on the edge), among the edges whose band holds
+  the vertex (``0 <= Delta_k <= delta_k``). This is the edge A's boundary crosses next to the
+  vertex, i.e. the side of the overlap the vertex belongs to: at a corner of an overlap
+  between aligned or nearly aligned faces (two squares stacked with collinear sides, offset
+  by less than they overlap) it is the facing edge, at depth = the overlap, where the
+  nearest edge would be the side edge at depth 0 (or the offset) and the stack would sink
+  through itself. It needs no bisector bounds, so a vertex next to a reflex corner of B
+  (in no zone) is held too. Where no ray leaves through a band edge, the nearest zone.
+  ``Delta >= 0`` always: a ray leaving B through edge k starts on its inner side.
+- ``"nearest"``: the paper's rule, the shallowest of the zones holding the vertex (ties:
+  the first edge), so a vertex on a bisector is never counted twice (``"convex"``: the
+  smallest depth).
+
+**On the boundary.** A vertex within ``1e-9`` of an edge length of B's boundary counts as
+inside when A is the first body of its pair and as neither inside nor approaching when it
+is the second: for exactly aligned faces (every corner of the overlap on the other body's
+boundary, inside or not by rounding) the pair then has the same two contacts as when the
+faces are slightly offset, in any orientation.
+
+**Approaching.** A vertex outside B within ``gap`` (``Capacity.gap``) of its boundary is
+listed behind the edge it faces (the smallest ``|Delta_k| + 2 (distance past the edge's
+ends)``) at its negative depth; the force law gives it no force until it touches.
+
+Everything is vmapped over pairs, both directions and all vertices; an ordered pair (A, B)
+costs one ``(V, V)`` table.
 
 The stepping path does not test every slot: :func:`vertex_candidates` keeps the vertices that
 lie in the other body's (slightly grown) bounding box, the only ones that can be inside it, and

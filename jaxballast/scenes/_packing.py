@@ -67,10 +67,11 @@ def filled_bed(
     config: PhysicsConfig | None = None,
 ) -> tuple[list[np.ndarray], float, Scene]:
     """A real fill of ``base`` grains (:func:`~jaxballast.scenes.fill`, at most ``fill_time``
-    s). Returns ``(polygons, width, scene)``: the settled world polygons (m), the inner box
-    width (m) and the fill scene (its parameters, configuration and skin)."""
+    s, at the stable step: a packing to start from, whose impacts need not dissipate
+    accurately). Returns ``(polygons, width, scene)``: the settled world polygons (m), the
+    inner box width (m) and the fill scene (its parameters, configuration and skin)."""
     scene0, state0, box0 = fill_scene(FillSpec(n_grains=base, seed=seed), params, config)
-    bed = fill(scene0, state0, t_max=fill_time, n_saves=0)
+    bed = fill(scene0, state0, t_max=fill_time, n_saves=0, accuracy="stable")
     return grain_polygons(bed.scene, bed.final.q), box0[2], bed.scene
 
 
