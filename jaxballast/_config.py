@@ -50,10 +50,11 @@ class PhysicsConfig:
     - `narrow_phase`: ``"zone"`` (the sensitivity-zone method, convex and non-convex grains) or
       ``"convex"`` (inside iff every edge depth >= 0, depth = the smallest, no zone cap).
     - `edge_choice`: which edge of the other body a penetrating vertex is behind.
-      ``"exit"`` (the default): the edge through which the vertex's own two edges leave the
-      other body first, so a corner of an overlap between aligned or nearly aligned faces is
-      pushed along the faces' normal, not sideways; where neither edge leaves through an
-      edge of the band, the nearest zone. ``"nearest"``: the paper's rule, the shallowest
+      ``"exit"`` (the default): an edge that one of the vertex's own two edges lies against
+      (a face against a face, within 14 degrees) and that the vertex projects onto; else
+      the edge through which the vertex's own two edges leave the other body first; so a
+      corner of an overlap between aligned or nearly aligned faces is pushed along the
+      faces' normal, not sideways; where neither holds, the nearest zone. ``"nearest"``: the paper's rule, the shallowest
       zone holding the vertex (``"convex"``: the smallest depth). See
       :mod:`jaxballast._narrowphase`.
     - `entry_test`: the paper's extra test that the vertex's outer bisector crosses the edge it

@@ -17,7 +17,11 @@ takes a vertex as inside when every edge depth is ``>= 0`` (no zone cap).
 
 **Which edge** (``PhysicsConfig.edge_choice``):
 
-- ``"exit"`` (default): walk from the vertex along A's two edges (as rays ``x + s u``); the
+- ``"exit"`` (default): first, a *facing* edge: an edge of B (in the band) that the vertex
+  projects onto and that one of A's two edges at the vertex lies against (outward normals
+  antiparallel within 14 degrees), the shallowest such: the overlap of two nearly aligned
+  faces, pushed apart along the faces' normal whatever the angles of their corners.
+  Otherwise walk from the vertex along A's two edges (as rays ``x + s u``); the
   edge of B through which the first of them leaves B (``n_k . u > 0`` at
   ``s = Delta_k / (n_k . u)``, the crossing on the edge), among the edges whose band holds
   the vertex (``0 <= Delta_k <= delta_k``). This is the edge A's boundary crosses next to the
@@ -185,13 +189,19 @@ _ON_EDGE = 1e-9
 
 
 def _rays(b_a, e_a):
-    """The two directions ``(2, 2)`` along A's edges away from its vertex: the outgoing
-    edge ``e_a`` and the reverse of the incoming one, which is ``e_a``'s reflection about
-    the outer bisector ``b_a`` (``b_a`` bisects the two outward normals)."""
+    """The two directions ``(2, 2)`` along A's edges away from its vertex, the outgoing edge
+    ``e_a`` and the reverse of the incoming one, and the two edges' outward normals
+    ``(2, 2)``. The incoming edge is ``e_a``'s reflection about the outer bisector ``b_a``
+    (``b_a`` bisects the two outward normals)."""
     n = jnp.stack([e_a[1], -e_a[0]])  # outward normal of the outgoing edge
     n_prev = 2.0 * jnp.dot(b_a, n) * b_a - n
     e_prev = jnp.stack([-n_prev[1], n_prev[0]])
-    return jnp.stack([e_a, -e_prev])
+    return jnp.stack([e_a, -e_prev]), jnp.stack([n, n_prev])
+
+
+# A face of A lies against edge k of B when their outward normals are antiparallel within
+# this cosine (about 14 degrees).
+_FACING = 0.97
 
 
 def _exit_edge(depth, t, wb: WorldShapes, band, rays, tol):
@@ -260,9 +270,17 @@ def _vertex_hit(
     nearest = jnp.argmin(jnp.where(zone, depth, jnp.inf))
     in_zone = jnp.any(zone)
     if config.edge_choice == "exit":
-        exit_edge, has_exit = _exit_edge(depth, t, wb, band, _rays(b_a, e_a), tol)
-        edge = jnp.where(has_exit, exit_edge, nearest)
-        found = has_exit | in_zone
+        rays, normals = _rays(b_a, e_a)
+        exit_edge, has_exit = _exit_edge(depth, t, wb, band, rays, tol)
+        # a face of A lying against an edge of B that the vertex projects onto: that edge
+        # (the overlap of two nearly aligned faces, whatever their corners' angles)
+        facing = -(
+            normals[:, None, 0] * -wb.nu[None, :, 0] + normals[:, None, 1] * -wb.nu[None, :, 1]
+        )
+        along = band & (t >= -tol) & (t <= wb.length + tol) & jnp.any(facing > _FACING, axis=0)
+        face_edge = jnp.argmin(jnp.where(along, depth, jnp.inf))
+        edge = jnp.where(jnp.any(along), face_edge, jnp.where(has_exit, exit_edge, nearest))
+        found = jnp.any(along) | has_exit | in_zone
     else:
         edge, found = nearest, in_zone
     penetrating = inside & found

@@ -22,7 +22,13 @@ from helpers import random_convex_polygon, random_nonconvex_polygon, to_shapely,
 
 from jaxballast._config import Params, PhysicsConfig
 from jaxballast._forces import normal_force
-from jaxballast._geometry import mass_properties, pack_shapes, validate_polygon, vertex_tables
+from jaxballast._geometry import (
+    interior_angles,
+    mass_properties,
+    pack_shapes,
+    validate_polygon,
+    vertex_tables,
+)
 from jaxballast._narrowphase import _take, pair_hits, to_world, vertex_hits
 
 pytestmark = pytest.mark.usefixtures("strict_promotion")  # conftest.py: float64 on, strict
@@ -226,6 +232,19 @@ def _first_exits(x, a_poly, b_poly):
     return out, dist
 
 
+def _faces(a_poly, i, b_poly, k, x, cos=0.97):
+    """Whether one of the two edges of A at its vertex ``i`` faces edge ``k`` of B
+    (outward normals antiparallel within ``cos``) and ``x`` projects onto edge k."""
+    n = len(a_poly)
+    p, e, length, nu = _inward(b_poly, k)
+    t = float(np.dot(x - p, e))
+    for j in (i, (i - 1) % n):
+        _, _, _, nu_a = _inward(a_poly, j)
+        if float(np.dot(nu_a, nu)) < -cos and -1e-9 <= t <= length + 1e-9:
+            return True
+    return False
+
+
 def _check_exits(h, x, a_poly, b_poly, zone_depth, fails, tally):
     """The default rule in one direction: every shallow inside vertex acts; its edge holds
     the first exit point of A's boundary (when that edge is within its zone depth), and
@@ -243,6 +262,9 @@ def _check_exits(h, x, a_poly, b_poly, zone_depth, fails, tally):
         p, e, _, nu = _inward(b_poly, k)
         if abs(depth[i] - float(np.dot(nu, x[i] - p))) > TOL or depth[i] < -TOL:
             fails.append(("depth is not the distance to the edge's line", i, depth[i]))
+        if _faces(a_poly, i, b_poly, k, x[i]):
+            tally["facing"] += 1  # a face of A against edge k, the vertex over it: chosen
+            continue
         exit_seg, _ = _segment_distances(point[i][None], b_poly)
         k_exit = int(np.argmin(exit_seg[0]))
         p_x, _, _, nu_x = _inward(b_poly, k_exit)
@@ -257,7 +279,7 @@ def _check_exits(h, x, a_poly, b_poly, zone_depth, fails, tally):
 def _compare_exits(batch, hits, q=None):
     polys = batch.world_polygons(q)
     depth = np.asarray(batch.shapes.depth)
-    fails, tally = [], {"shallow": 0, "exits": 0, "outside active": 0}
+    fails, tally = [], {"shallow": 0, "exits": 0, "facing": 0, "outside active": 0}
     for i, (ia, ib) in enumerate(np.asarray(batch.idx)):
         for d, (own, other) in enumerate(((ia, ib), (ib, ia))):
             h = jax.tree_util.tree_map(lambda a, i=i, d=d: a[i, d], hits)
@@ -266,6 +288,75 @@ def _compare_exits(batch, hits, q=None):
                          depth[other, : len(polys[other])], fails, tally)  # fmt: skip
             fails[before:] = [(i, d, *f) for f in fails[before:]]
     return fails, tally
+
+
+@functools.cache
+def _mirrored_batch():
+    """Random convex A and its mirror image B across one of A's edges whose end corners are
+    not acute (the two share that face, corner on corner), B pushed into A by ``d`` (2-40 %
+    of the smallest zone depth) along the face's normal and shifted along it by ``s`` (0,
+    1e-12 m, or up to 0.9 d, of either sign), the pair turned by a random angle about a
+    random point. Returns the batch and per pair ``(d, A's outward unit face normal)``."""
+    rng = np.random.default_rng(23)
+    polys, info = [], []
+    while len(info) < N_PAIRS:
+        a = random_convex_polygon(rng)
+        angles = np.degrees(interior_angles(a))
+        faces = [k for k in range(len(a)) if min(angles[k], angles[(k + 1) % len(a)]) >= 90.0]
+        if not faces:
+            continue
+        k = int(rng.choice(faces))
+        p, e, _, nu = _inward(a, k)
+        n = -nu
+        rel = a - p
+        b = (p + rel - 2.0 * np.outer(rel @ n, n))[::-1]  # mirror across the face line, CCW
+        d = rng.uniform(0.02, 0.4) * min(_zone_depths(a).min(), _zone_depths(b).min())
+        s = [0.0, 1e-12, rng.uniform(-0.9, 0.9) * d][len(info) % 3]
+        b = b - d * n + s * e
+        turn, centre = rng.uniform(0, 2 * np.pi), rng.uniform(-1, 1, size=2)
+        rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+        polys += [(a - centre) @ rot.T + centre, (b - centre) @ rot.T + centre]
+        info.append((d, rot @ n))
+    return Batch(polys), info
+
+
+def _net_push(batch, hits, info):
+    """Per pair: the sum over its acting contacts of depth times the outward normal of the
+    edge, as a force on A, split into its components against A's face normal (the push
+    apart) and along the face (sideways), in units of the overlap d."""
+    polys = batch.world_polygons()
+    out = []
+    for i, (d, n) in enumerate(info):
+        f = np.zeros(2)
+        for direction in (0, 1):
+            for v in np.flatnonzero(hits.active[i, direction] & (hits.depth[i, direction] > 0)):
+                other = polys[2 * i + 1 - direction]
+                _, _, _, nu_k = _inward(other, int(hits.edge[i, direction, v]))
+                push = hits.depth[i, direction, v] * -nu_k  # on the vertex's owner
+                f += push if direction == 0 else -push
+        out.append((-f @ n / d, abs(f @ np.array([-n[1], n[0]])) / d))
+    return np.array(out)
+
+
+def test_faces_meeting_face_to_face_are_pushed_apart_along_their_normal():
+    """Random convex pairs overlapping face to face (the mirrored batch: equal faces whose
+    corners, of 90 degrees or more, coincide or are offset by less than the overlap, in any
+    orientation). With the default rule every pair is pushed apart along the face normal by
+    two contacts or more at depth d (a face of the vertex lies against the other face, so
+    that face is chosen), with a sideways part below 0.35 of the push, none when the corners
+    coincide. (With corners sharper than 90 degrees a face-to-face overlap can have
+    no vertex inside the other body at all, and then neither rule gives a force: that needs
+    an edge-edge contact, not built yet.)"""
+    batch, info = _mirrored_batch()
+    push = _net_push(batch, batch.hits(EXIT), info)
+    assert np.all(push[:, 0] >= 1.9), np.sort(push[:, 0])[:5]  # two contacts at depth d
+    coincident = np.arange(len(info)) % 3 < 2
+    np.testing.assert_allclose(push[coincident, 1], 0.0, atol=1e-6)
+    assert np.all(push[:, 1] <= 0.35 * push[:, 0]), np.max(push[:, 1] / push[:, 0])
+    # the paper's rule leaves some pairs nearly without a push (the corner contacts found
+    # behind the side edges at a small depth)
+    weak = _net_push(batch, batch.hits(ZONE), info)[:, 0] < 0.5
+    assert weak.sum() >= 5, weak.sum()
 
 
 @pytest.mark.parametrize("turn", [0.0, 2.1], ids=["as_built", "turned"])
@@ -280,7 +371,8 @@ def test_exit_rule_on_random_shallow_pairs_matches_shapely(turn):
     q = jnp.asarray(np.concatenate([q[:, :2] @ rot.T, q[:, 2:] + turn], axis=1))
     fails, tally = _compare_exits(batch, batch.hits(EXIT, q), q)
     assert not fails, fails[:5]
-    assert tally["shallow"] >= 150 and tally["exits"] >= 0.9 * tally["shallow"], tally
+    checked = tally["exits"] + tally["facing"]
+    assert tally["shallow"] >= 150 and checked >= 0.9 * tally["shallow"], tally
     assert tally["outside active"] == 0, tally
 
 
