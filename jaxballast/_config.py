@@ -54,8 +54,8 @@ class PhysicsConfig:
       (a face against a face, within 14 degrees) and that the vertex projects onto; else
       the edge through which the vertex's own two edges leave the other body first; so a
       corner of an overlap between aligned or nearly aligned faces is pushed along the
-      faces' normal, not sideways; where neither holds, the nearest zone. ``"nearest"``: the paper's rule, the shallowest
-      zone holding the vertex (``"convex"``: the smallest depth). See
+      faces' normal, not sideways; where neither holds, the nearest zone. ``"nearest"``: the
+      paper's rule, the shallowest zone holding the vertex (``"convex"``: the smallest depth). See
       :mod:`jaxballast._narrowphase`.
     - `entry_test`: the paper's extra test that the vertex's outer bisector crosses the edge it
       is found behind (drops false hits next to the reflex corners of non-convex grains). Off by
