@@ -87,7 +87,8 @@ def _block_on(grains, walls, params, x0, x1, thickness=0.03):
     y0, y1 = top + 1e-3, top + 1e-3 + thickness
     block = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
     scene, q0 = jb.make_scene(grains + [block], walls, params=params, allow_overlap=True)
-    return scene, q0, fill(scene, jb.initial_state(scene, q0), t_max=0.6, n_saves=0)
+    run = fill(scene, jb.initial_state(scene, q0), t_max=0.6, n_saves=0, accuracy="stable")
+    return scene, q0, run  # the stable step: these tests are about contacts, not dissipation
 
 
 def test_a_block_does_not_sink_into_a_random_bed(twenty):
@@ -124,7 +125,7 @@ def test_a_block_rests_flat_on_a_layer_of_grains():
         grains.append(p + np.array([0.03 + k * 0.06, -p[:, 1].min()]))
     walls = jb.box_polygons(width, 0.3, 0.02)
     layer, q0 = jb.make_scene(grains, walls, allow_overlap=True)
-    settled = fill(layer, jb.initial_state(layer, q0), t_max=0.6, n_saves=0)
+    settled = fill(layer, jb.initial_state(layer, q0), t_max=0.6, n_saves=0, accuracy="stable")
     grains = _polygons(settled.scene, _all_q(settled))[:6]
     x0, x1 = 0.25 * width, 0.75 * width
     bed, _, out = _block_on(grains, walls, layer.params, x0, x1)
