@@ -195,16 +195,21 @@ def _check_direction(h, x, poly, zone_depth, fails, tally):
     tally["deep"] += int(deep.sum())
 
 
-def _compare_with_oracle(batch, hits, q=None):
+_COUNTS = ("shallow", "outside", "fan", "deep")  # what _check_direction tallies
+
+
+def _compare_with_oracle(batch, hits, q=None, check=None, counts=_COUNTS):
+    """Run ``check`` (default :func:`_check_direction`) on both directions of every pair;
+    returns the failures (tagged with pair and direction) and the tally of ``counts``."""
+    check = _check_direction if check is None else check
     polys = batch.world_polygons(q)
     depth = np.asarray(batch.shapes.depth)
-    fails, tally = [], {"shallow": 0, "outside": 0, "fan": 0, "deep": 0}
+    fails, tally = [], dict.fromkeys(counts, 0)
     for i, (ia, ib) in enumerate(np.asarray(batch.idx)):
         for d, (own, other) in enumerate(((ia, ib), (ib, ia))):
             h = jax.tree_util.tree_map(lambda a, i=i, d=d: a[i, d], hits)
             before = len(fails)
-            _check_direction(h, polys[own], polys[other], depth[other, : len(polys[other])],
-                             fails, tally)  # fmt: skip
+            check(h, polys[own], polys[other], depth[other, : len(polys[other])], fails, tally)
             fails[before:] = [(i, d, *f) for f in fails[before:]]
     return fails, tally
 
@@ -245,11 +250,11 @@ def _faces(a_poly, i, b_poly, k, x, cos=0.97):
     return False
 
 
-def _check_exits(h, x, a_poly, b_poly, zone_depth, fails, tally):
+def _check_exits(h, x, b_poly, zone_depth, fails, tally):
     """The default rule in one direction: every shallow inside vertex acts; its edge holds
     the first exit point of A's boundary (when that edge is within its zone depth), and
     ``Delta`` is the distance to that edge's line, >= 0."""
-    n = len(x)
+    n, a_poly = len(x), x
     act, edge, depth = h.active[:n], h.edge[:n], h.depth[:n]
     inside, dist, seg, nearest, _ = _oracle(x, b_poly)
     shallow = inside & (dist <= 0.5 * zone_depth[nearest])
@@ -274,20 +279,6 @@ def _check_exits(h, x, a_poly, b_poly, zone_depth, fails, tally):
                 fails.append(("edge does not hold the first exit", i, k, k_exit))
     tally["shallow"] += int(shallow.sum())
     tally["outside active"] += int((~inside & act & (depth > TOL)).sum())
-
-
-def _compare_exits(batch, hits, q=None):
-    polys = batch.world_polygons(q)
-    depth = np.asarray(batch.shapes.depth)
-    fails, tally = [], {"shallow": 0, "exits": 0, "facing": 0, "outside active": 0}
-    for i, (ia, ib) in enumerate(np.asarray(batch.idx)):
-        for d, (own, other) in enumerate(((ia, ib), (ib, ia))):
-            h = jax.tree_util.tree_map(lambda a, i=i, d=d: a[i, d], hits)
-            before = len(fails)
-            _check_exits(h, polys[own], polys[own], polys[other],
-                         depth[other, : len(polys[other])], fails, tally)  # fmt: skip
-            fails[before:] = [(i, d, *f) for f in fails[before:]]
-    return fails, tally
 
 
 @functools.cache
@@ -369,7 +360,8 @@ def test_exit_rule_on_random_shallow_pairs_matches_shapely(turn):
     q = np.asarray(batch.q)
     rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
     q = jnp.asarray(np.concatenate([q[:, :2] @ rot.T, q[:, 2:] + turn], axis=1))
-    fails, tally = _compare_exits(batch, batch.hits(EXIT, q), q)
+    counts = ("shallow", "exits", "facing", "outside active")
+    fails, tally = _compare_with_oracle(batch, batch.hits(EXIT, q), q, _check_exits, counts)
     assert not fails, fails[:5]
     checked = tally["exits"] + tally["facing"]
     assert tally["shallow"] >= 150 and checked >= 0.9 * tally["shallow"], tally
