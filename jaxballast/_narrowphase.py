@@ -204,10 +204,11 @@ def _rays(b_a, e_a):
 _FACING = 0.97
 
 
-def _exit_edge(depth, t, wb: WorldShapes, band, rays, tol):
-    """The edge of B through which A's boundary leaves B first, walking from the vertex
-    along A's two edges (``rays (2, 2)``), among the edges where ``band``; and whether there
-    is one. ``depth``, ``t`` ``(V,)`` are the vertex's edge depth and along-edge coordinate.
+def _exits(depth, t, wb: WorldShapes, band, rays, tol):
+    """Per edge of B ``(V,)``: the distance along A's boundary, walking from the vertex along
+    A's two edges (``rays (2, 2)``), at which it leaves B through that edge (``inf`` where it
+    does not, or where not ``band``). ``depth``, ``t`` ``(V,)`` are the vertex's edge depth
+    and along-edge coordinate.
 
     A ray ``x + s u`` leaves B through edge k where ``n_k . u > 0`` at
     ``s = Delta_k / (n_k . u)``, crossing it at ``t_k + s e_k . u``, which must lie on the
@@ -219,9 +220,7 @@ def _exit_edge(depth, t, wb: WorldShapes, band, rays, tol):
     t_cross = t[None, :] + s * e_dot
     on_edge = (t_cross >= -tol[None, :]) & (t_cross <= wb.length[None, :] + tol[None, :])
     ok = band[None, :] & leaves & on_edge & (s >= -tol[None, :])
-    first = jnp.min(jnp.where(ok, s, jnp.inf), axis=0)  # (V,) nearest exit through each edge
-    edge = jnp.argmin(first)
-    return edge, jnp.isfinite(first[edge])
+    return jnp.min(jnp.where(ok, s, jnp.inf), axis=0)  # the nearer of the two rays
 
 
 def _vertex_hit(
@@ -267,31 +266,32 @@ def _vertex_hit(
     if config.entry_test:
         entered = _entry_ok(b_a[None, :], wb.e, wb.nu, d, wb.length)
         band, zone = band & entered, zone & entered
-    nearest = jnp.argmin(jnp.where(zone, depth, jnp.inf))
-    in_zone = jnp.any(zone)
+    # One selection over the edges by (tier, value): inside, a facing edge (tier 0, by
+    # depth), else the first exit (1, by distance along A's edges), else the nearest zone
+    # (2, by depth); outside, the edge the vertex faces (0, by |Delta| + 2 x its distance
+    # past the edge's ends, so at a corner the edge it faces wins), kept when within `gap`.
+    none = jnp.full_like(depth, 3)
     if config.edge_choice == "exit":
         rays, normals = _rays(b_a, e_a)
-        exit_edge, has_exit = _exit_edge(depth, t, wb, band, rays, tol)
-        # a face of A lying against an edge of B that the vertex projects onto: that edge
-        # (the overlap of two nearly aligned faces, whatever their corners' angles)
+        first = _exits(depth, t, wb, band, rays, tol)
         facing = -(
             normals[:, None, 0] * -wb.nu[None, :, 0] + normals[:, None, 1] * -wb.nu[None, :, 1]
         )
         along = band & (t >= -tol) & (t <= wb.length + tol) & jnp.any(facing > _FACING, axis=0)
-        face_edge = jnp.argmin(jnp.where(along, depth, jnp.inf))
-        edge = jnp.where(jnp.any(along), face_edge, jnp.where(has_exit, exit_edge, nearest))
-        found = jnp.any(along) | has_exit | in_zone
+        exits = jnp.isfinite(first)
+        tier_in = jnp.where(along, 0, jnp.where(exits, 1, jnp.where(zone, 2, none)))
+        value_in = jnp.where(~along & exits, first, depth)
     else:
-        edge, found = nearest, in_zone
+        tier_in, value_in = jnp.where(zone, 0, none), depth
+    faces = valid & (depth <= tol)
+    outside = ~inside & ~touching & valid_a
+    tier = jnp.where(inside, tier_in, jnp.where(outside & faces, 0, none))
+    value = jnp.where(inside, value_in, jnp.abs(depth) + 2.0 * jnp.abs(off))
+    best = jnp.min(tier)
+    edge = jnp.argmin(jnp.where(tier == best, value, jnp.inf))
+    found = best < 3
     penetrating = inside & found
-    # approaching: outside B within `gap` of an edge, listed behind the nearest edge (its
-    # distance past the edge's ends counted twice, so at a corner the edge that the vertex
-    # faces wins), at its negative depth
-    score = jnp.where(valid & (depth <= tol), jnp.abs(depth) + 2.0 * jnp.abs(off), jnp.inf)
-    near_edge = jnp.argmin(score)
-    near = (jnp.min(dist2) <= gap**2) & jnp.isfinite(score[near_edge])
-    approaching = ~inside & ~touching & valid_a & near
-    edge = jnp.where(penetrating, edge, near_edge)
+    approaching = outside & found & (dist2[edge] <= gap**2)
     active = penetrating | approaching
     delta = jnp.where(active, depth[edge], 0.0)
     if config.narrow_phase == "convex":
