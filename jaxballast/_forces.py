@@ -136,10 +136,6 @@ class ContactList(eqx.Module):
     slot: Int[Array, " C"]
     touching: Bool[Array, " C"] | None = None
 
-    def with_mask(self, mask: Bool[Array, " C"]) -> ContactList:
-        """The same list with another mask (e.g. only the contacts with ``Delta > 0``)."""
-        return eqx.tree_at(lambda c: c.mask, self, mask)
-
     @property
     def capacity(self) -> int:
         return self.body_a.shape[0]
@@ -198,9 +194,10 @@ def contact_forces(
     )
     delta, ddelta, point, n, t, v_t = kin
     m_star = 1.0 / (shapes.inv_mass[body_a] + shapes.inv_mass[body_b])
-    if c.touching is not None or not config.clip_tension:  # see ContactList.touching
-        held = c.touching if c.touching is not None and config.clip_tension else False
-        mask = mask & ((delta > 0.0) | held)
+    if not config.clip_tension:  # see ContactList.touching
+        mask = mask & (delta > 0.0)
+    elif c.touching is not None:
+        mask = mask & ((delta > 0.0) | c.touching)
     lam = jnp.where(mask, normal_force(delta, ddelta, m_star, params, config), 0.0)
     force = lam[:, None] * n
     f_t = jnp.zeros_like(lam)

@@ -274,9 +274,8 @@ def _vertex_hit(
     if config.edge_choice == "exit":
         rays, normals = _rays(b_a, e_a)
         first = _exits(depth, t, wb, band, rays, tol)
-        facing = -(
-            normals[:, None, 0] * -wb.nu[None, :, 0] + normals[:, None, 1] * -wb.nu[None, :, 1]
-        )
+        # n_A . n_k < -cos, with n_k = -nu_k: n_A . nu_k > cos
+        facing = normals[:, None, 0] * wb.nu[None, :, 0] + normals[:, None, 1] * wb.nu[None, :, 1]
         along = band & (t >= -tol) & (t <= wb.length + tol) & jnp.any(facing > _FACING, axis=0)
         exits = jnp.isfinite(first)
         tier_in = jnp.where(along, 0, jnp.where(exits, 1, jnp.where(zone, 2, none)))

@@ -313,12 +313,12 @@ def _solve(
         progress_meter=meter,
     )
     out = _solution(scene, solver, sol, n_saves, series, adaptive, grain)
-    if energy:  # simulate's check, inside the same program
-        start, end = _mechanical_energy(scene, state), _mechanical_energy(scene, out.final)
-        stats = dict(out.stats, energy_start=start, energy_end=end)
-        grew = end > start + _energy_slack(scene, state)
-        status = out.status | jnp.where(grew, int(Status.UNSTABLE), 0).astype(out.status.dtype)
-        out = eqx.tree_at(lambda s: (s.stats, s.status), out, (stats, status))
+    if energy:  # for simulate's check, inside the same program
+        stats = dict(
+            out.stats, energy_start=_mechanical_energy(scene, state),
+            energy_end=_mechanical_energy(scene, out.final),
+        )  # fmt: skip
+        out = eqx.tree_at(lambda s: s.stats, out, stats)
     return out
 
 
@@ -625,7 +625,7 @@ def simulate(
                 scene, st = _grow(scene, st, sol.final.flags)
                 retries += 1
                 continue
-            if check and Status.UNSTABLE not in status:  # also across chunks: from the start
+            if check:  # the energy from the run's start: UNSTABLE when it grew
                 e0 = e0 if pieces else float(sol.stats["energy_start"])
                 if float(sol.stats["energy_end"]) > e0 + slack:
                     status = status | Status.UNSTABLE

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._timestep import DEFAULT_ACCURACY
+from ._timestep import DEFAULT_ACCURACY, step_for
 
 __all__ = ["main", "build_parser", "OUTPUTS", "MAX_STEPS"]
 
@@ -176,7 +176,7 @@ def run_fill(args: argparse.Namespace) -> int:
     with jax.enable_x64(args.float64):
         try:
             scene, state, box = _build_fill(args)
-            dt = _time_step(scene, args.accuracy)
+            dt = step_for(scene, args.accuracy)  # the step fill would pick
         except ValueError as err:  # a parameter the library refuses
             return _refuse(f"{err} (nothing was written)")
         problem = _check_duration(args, dt)
@@ -281,13 +281,6 @@ def _accuracy(text: str):
             f"must be a number in (0, 1) or 'stable'; got {text!r}"
         ) from None
     return value
-
-
-def _time_step(scene, accuracy) -> float:
-    """The time step (s) the run will use: the one :func:`~jaxballast.scenes.fill` picks."""
-    from ._timestep import step_for
-
-    return step_for(scene, accuracy)
 
 
 def _at_least(x: float) -> str:
