@@ -16,6 +16,7 @@ from jaxballast._timestep import (
     restitution,
     step_for,
 )
+from jaxballast.scenes import fill
 
 FLOOR = [np.array([[-0.5, -0.1], [0.5, -0.1], [0.5, 0.0], [-0.5, 0.0]])]
 SIDE = 0.04  # m
@@ -114,6 +115,21 @@ def test_undamped_bounces_keep_their_energy_at_the_accurate_step():
     assert abs(energy[apex[9]] / e0 - 1) < tol, energy[apex[:10]] / e0
 
 
+def test_new_settings_are_checked_where_they_enter():
+    """``Capacity.gap`` must be in [0, skin), ``PhysicsConfig.edge_choice`` one of its two
+    rules, and ``fill``'s accuracy a tolerance or 'stable', each raised naming the field
+    before any work."""
+    for gap in (-1e-4, 0.005, float("nan")):
+        with pytest.raises(ValueError, match="Capacity.gap"):
+            jb.Capacity(skin=0.005, gap=gap)
+    assert jb.Capacity(skin=0.005, gap=0.0).gap == 0.0
+    with pytest.raises(ValueError, match="PhysicsConfig.edge_choice"):
+        jb.PhysicsConfig(edge_choice="shallowest")
+    scene, q0 = _impact_scene(0.9, False)
+    with pytest.raises(ValueError, match="accuracy must be"):
+        fill(scene, jb.initial_state(scene, q0), t_max=0.01, accuracy=2.0)
+
+
 def test_accurate_step_checks_its_arguments_and_stays_below_the_stable_step():
     scene, _ = _impact_scene(0.9, False)
     stable = float(jb.stable_step(scene))
@@ -125,6 +141,7 @@ def test_accurate_step_checks_its_arguments_and_stays_below_the_stable_step():
             jb.accurate_step(scene, bad)
     with pytest.raises(ValueError, match="Scene"):
         jb.accurate_step(scene.params, 0.1)
-    with pytest.raises(ValueError, match="accuracy"):
-        step_for(scene, "fast")
+    for bad in ("fast", 0.0, 1.5, float("nan"), None):
+        with pytest.raises(ValueError, match="accuracy must be"):
+            step_for(scene, bad)
     assert step_for(scene, "stable") == pytest.approx(stable)
