@@ -303,9 +303,15 @@ def _nonzero(flags: Bool[Array, "..."], size: int) -> Int[Array, " size"]:
     row = jnp.searchsorted(upto, k, side="left").astype(jnp.int32)
     r = jnp.minimum(row, rows - 1)
     need = k - (upto[r] - per_row[r])
+    # the column of the need-th set bit: the smallest c with bits 0..c holding `need` set
+    # bits, by bisection over the columns
     b = bits[r]
-    below = lambda c: jax.lax.population_count(b & ((2 << c) - 1)) < need  # bits 0..c too few
-    col = sum(below(c).astype(jnp.int32) for c in range(width))
+    lo, hi = jnp.zeros_like(need), jnp.full_like(need, width - 1)
+    for _ in range((width - 1).bit_length()):
+        mid = (lo + hi) // 2
+        enough = jax.lax.population_count(b & ((2 << mid) - 1)) >= need
+        lo, hi = jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
+    col = lo
     return jnp.where(row < rows, r * width + col, n).astype(jnp.int32)
 
 

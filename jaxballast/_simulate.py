@@ -209,6 +209,7 @@ def solve(
     )  # fmt: skip
     steps = _max_steps(max_steps, run.duration, run.dt, run.adaptive)
     dtype = jnp.asarray(state.q).dtype
+    state = _begin(run.solver, scene, state, jnp.asarray(run.step, dtype))
     return _solve(
         scene, state, jnp.asarray(duration, dtype), jnp.asarray(run.step, dtype),
         run.first_step(dtype), None, solver=run.solver, n_saves=n_saves, series=series,
@@ -243,7 +244,8 @@ def _prepare(
     are checked; traced ones pass)."""
     solver = SemiImplicitEuler() if solver is None else solver
     if dt is None:
-        dt = stable_step(scene)
+        with jax.ensure_compile_time_eval():
+            dt = stable_step(scene)
     d, h = _check_args(scene, state, duration, dt, n_saves, solver)
     if series and n_saves == 0:
         raise ValueError("series=True needs n_saves >= 1 (the series are saved at those times)")
@@ -267,6 +269,21 @@ def save_times(t0, dt, n, n_saves: int):
     ``n`` the number of steps, traced)."""
     k = jnp.round(n * jnp.arange(1, n_saves + 1, dtype=dt.dtype) / n_saves)
     return t0 + dt * k
+
+
+def _begin(solver, scene: Scene, state: State, dt) -> State:
+    """``state`` with the solver's own state built from it (:meth:`GrainSolver.start`, e.g.
+    Park's start-up history), in a program of its own: compiled once per scene structure
+    and shared by every run program of that solver (in each of them it would be compiled
+    again), and every chunk of :func:`simulate` then sees the same state type."""
+    if not isinstance(solver, GrainSolver):
+        return state
+    return dataclasses.replace(state, contacts=_start(solver, scene, state, dt))
+
+
+@eqx.filter_jit
+def _start(solver, scene, state, dt):
+    return solver.start(scene, state, dt)
 
 
 @eqx.filter_jit
@@ -599,7 +616,8 @@ def simulate(
     check = bool(check_energy) and _undriven_damped(scene)
     slack = float(_energy_slack(scene, state)) if check else 0.0
     e0 = 0.0
-    pieces, retries, done, st = [], 0, 0, state
+    st = _begin(run.solver, scene, state, jnp.asarray(h, dtype))  # every chunk: one program
+    pieces, retries, done = [], 0, 0
     bar = _progress_bar(progress, d)
     try:
         while done < n_total:
@@ -772,7 +790,8 @@ def _mechanical_energy(scene: Scene, state: State):
 
 def _check_step(scene: Scene, dt: float, allow_unstable: bool):
     """Refuse an explicit step above :func:`stable_step` (unless `allow_unstable`)."""
-    limit = float(np.min(np.asarray(stable_step(scene, safety=1.0))))
+    with jax.ensure_compile_time_eval():  # concrete even when solve is traced by a caller's jit
+        limit = float(np.min(np.asarray(stable_step(scene, safety=1.0))))
     if dt > limit * (1 + 1e-9) and not allow_unstable:
         raise SimulationError(
             f"the step dt = {dt:g} s is above the stable step of the explicit scheme, {limit:g} s "

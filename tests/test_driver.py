@@ -100,6 +100,20 @@ def test_simulate_refuses_a_step_above_the_stable_step_and_accepts_jax_scalars()
         jb.solve(scene, state, 0.01, -1e-4)
 
 
+def test_solve_traces_inside_a_callers_jit_with_the_scene_closed_over():
+    """The step check and the default step are worked out from the concrete scene even when a
+    caller's jit traces the solve (before, the check raised TracerArrayConversionError). Only
+    traced here (``jax.eval_shape``): no extra program is compiled."""
+    scene, state = drop()
+    out = jax.eval_shape(lambda st: jb.solve(scene, st, 0.01, DT).final.q, state)
+    assert out.shape == state.q.shape
+    default = jax.eval_shape(lambda st: jb.solve(scene, st, 0.01).steps, state)
+    assert default.shape == ()
+    stable = float(jb.stable_step(scene))
+    with pytest.raises(jb.SimulationError, match="above the stable step"):
+        jax.eval_shape(lambda st: jb.solve(scene, st, 0.01, 3.0 * stable).final.q, state)
+
+
 def test_energy_growth_of_an_undriven_damped_scene_is_an_error():
     """At 3x the stable step (allowed explicitly) the explicit scheme pumps energy into the
     contacts; the checked loop stops with a clear error instead of returning grains flying."""

@@ -470,10 +470,15 @@ class Park(GrainSolver):
         shape = jax.eval_shape(lambda q: park_residual(scene, fc, t1, q, hist)[1], q0)
         cf0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
         f, t = jnp.zeros((), bool), jnp.ones((), q0.dtype)
-        mat = None
-        if self.refresh == "step":
-            mat = iteration_matrix(self.jacobian, scene, fc, t1, q0, hist)
-        stale = f if mat is not None else None
+        mat = stale = None
+        if self.refresh == "step" and self.jacobian != "none":
+            # built inside the loop at the first iteration (the predictor): one copy of the
+            # matrix code in the program; until then a placeholder of its shape
+            kind = jax.eval_shape(
+                lambda q: iteration_matrix(self.jacobian, scene, fc, t1, q, hist), q0
+            )
+            mat = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), kind)
+            stale = jnp.ones((), bool)
         start = _Newton(q0, t, jnp.zeros((), jnp.int32), f, cf0, mat, stale)
         body = lambda c: self._iteration(scene, fc, t1, hist, c)
         if not self.unroll:
