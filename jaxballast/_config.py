@@ -160,8 +160,18 @@ class Capacity:
         candidates_needed: int = 0,
     ) -> Capacity:
         """A capacity at least 1.5x the one needed, for a retry after overflow. `candidates`
-        stays None (following `contacts`) while that is enough."""
+        stays None (following `contacts`) while that is enough.
+
+        A buffer that overflowed truncates what the later stages see (too few cells: too few
+        pairs; too few pairs: too few candidates and contacts), so their counts are scaled by
+        the overflow ratio upstream of them: one retry usually suffices (each is a compile)."""
         grow = lambda have, need, extra: have if need <= have else int(1.5 * need) + extra
+        ratio = lambda need, have: max(1.0, need / have)
+        cells = ratio(cell_needed, self.cell)
+        pairs_needed = math.ceil(pairs_needed * cells)
+        upstream = cells * ratio(pairs_needed, self.pairs)
+        contacts_needed = math.ceil(contacts_needed * upstream)
+        candidates_needed = math.ceil(candidates_needed * upstream)
         contacts = grow(self.contacts, contacts_needed, 32)
         candidates = self.candidates
         have = contacts if candidates is None else candidates

@@ -14,8 +14,10 @@ same :class:`~jaxballast.Solution` layout:
   ``"regularized"`` or ``"none"``), which it requires: a reference solution for small scenes.
 
 Durations are traced: a run of another length reuses the compiled program, whose static
-``max_steps`` is rounded up to a power of two. Memory does not grow with the number of
-steps: only the ``n_saves`` snapshots are stored.
+``max_steps`` is rounded up to ``16 * 8^k``, so durations within a factor of 8 share one
+program (the cap only bounds the loop; a checkpointed gradient keeps ``log2(max_steps)``
+checkpoints). Memory does not grow with the number of steps: only the ``n_saves`` snapshots
+are stored.
 """
 
 from __future__ import annotations
@@ -130,8 +132,12 @@ def _traced(tree) -> bool:
 
 
 def _bucket(n: int) -> int:
-    """``n`` rounded up to a power of two (at least 16): nearby durations share a program."""
-    return max(16, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
+    """``n`` rounded up to ``16 * 8^k`` (16, 128, 1024, ...): durations within a factor of 8
+    share a program (``max_steps`` is static)."""
+    size = 16
+    while size < n:
+        size *= 8
+    return size
 
 
 def _max_steps(max_steps, d, h, adaptive: bool) -> int:
@@ -194,7 +200,7 @@ def solve(
     - `dt0`: the adaptive controller's first step (default `dt`; ``None`` lets diffrax
       choose).
     - `max_steps` (static): steps allowed, accepted and rejected; default the number of
-      steps (four times that for an adaptive controller) rounded up to a power of two.
+      steps (four times that for an adaptive controller) rounded up to ``16 * 8^k``.
     - `allow_unstable`: let the explicit scheme run above :func:`stable_step` (refused with
       :class:`SimulationError` otherwise, when `dt` and the parameters are concrete: there
       it ejects grains without producing a non-finite number).
@@ -209,12 +215,17 @@ def solve(
     )  # fmt: skip
     steps = _max_steps(max_steps, run.duration, run.dt, run.adaptive)
     dtype = jnp.asarray(state.q).dtype
-    state = _begin(run.solver, scene, state, jnp.asarray(run.step, dtype))
+    step = jnp.asarray(run.step, dtype)
+    state = _begin(run.solver, scene, state, step)
+    duration = jnp.asarray(duration, dtype)
+    ts = None
+    if n_saves:  # the grid as simulate passes it: solve and simulate share one program
+        ts = save_times(state.t, step, jnp.maximum(jnp.round(duration / step), 1.0), n_saves)
     return _solve(
-        scene, state, jnp.asarray(duration, dtype), jnp.asarray(run.step, dtype),
-        run.first_step(dtype), None, solver=run.solver, n_saves=n_saves, series=series,
-        n_columns=run.n_columns, settle=settle, controller=run.controller, max_steps=steps,
-        adjoint=adjoint, progress=progress, adaptive=run.adaptive,
+        scene, state, duration, step, run.first_step(dtype), ts, solver=run.solver,
+        n_saves=n_saves, series=series, n_columns=run.n_columns, settle=settle,
+        controller=run.controller, max_steps=steps, adjoint=adjoint, progress=progress,
+        adaptive=run.adaptive, t_origin=jnp.asarray(state.t, dtype),
     )  # fmt: skip
 
 
@@ -289,15 +300,13 @@ def _start(solver, scene, state, dt):
 @eqx.filter_jit
 def _solve(
     scene, state, duration, dt, dt0, save_ts, *, solver, n_saves, series, n_columns, settle,
-    controller, max_steps, adjoint, progress, adaptive, t_origin=None, energy=False,
+    controller, max_steps, adjoint, progress, adaptive, t_origin,
 ):  # fmt: skip
     grain = isinstance(solver, GrainSolver)
     t0 = state.t
     n = jnp.maximum(jnp.round(duration / dt), 1.0)
     t1 = t0 + n * dt
-    if save_ts is None and n_saves:
-        save_ts = save_times(t0, dt, n, n_saves)
-    elif n_saves:  # a chunk of simulate: the global grid, clipped to this chunk
+    if n_saves:  # the run's grid (of all of simulate's chunks), clipped to this run
         save_ts = jnp.clip(save_ts, t0, t1)
     obs0 = _zero_obs(scene, state.q.dtype) if (series and grain) else None
     y0 = Kin(state.q, state.v, encode_status(0).astype(state.q.dtype), obs0)
@@ -311,7 +320,6 @@ def _solve(
     meter = diffrax.NoProgressMeter()
     if progress:
         meter = diffrax.TqdmProgressMeter(refresh_steps=max(1, max_steps // 200))
-    origin = t0 if t_origin is None else t_origin
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
         solver,
@@ -324,19 +332,12 @@ def _solve(
         stepsize_controller=diffrax.ConstantStepSize() if controller is None else controller,
         max_steps=max_steps,
         solver_state=solver.start(scene, state, dt) if grain else None,
-        event=_events(scene, origin, settle, grain),
+        event=_events(scene, t_origin, settle, grain),
         throw=False,
         adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
         progress_meter=meter,
     )
-    out = _solution(scene, solver, sol, n_saves, series, adaptive, grain)
-    if energy:  # for simulate's check, inside the same program
-        stats = dict(
-            out.stats, energy_start=_mechanical_energy(scene, state),
-            energy_end=_mechanical_energy(scene, out.final),
-        )  # fmt: skip
-        out = eqx.tree_at(lambda s: s.stats, out, stats)
-    return out
+    return _solution(scene, solver, sol, n_saves, series, adaptive, grain)
 
 
 def vector_field(t, y: Kin, scene: Scene) -> Kin:
@@ -631,7 +632,7 @@ def simulate(
                     solver=run.solver, n_saves=n_saves, series=series,
                     n_columns=run.n_columns, settle=settle, controller=run.controller,
                     max_steps=steps, adjoint=None, progress=False, adaptive=run.adaptive,
-                    t_origin=jnp.asarray(t0, dtype), energy=check,
+                    t_origin=jnp.asarray(t0, dtype),
                 )  # fmt: skip
                 jax.block_until_ready(sol.final.q)
             except KeyboardInterrupt:
@@ -644,10 +645,12 @@ def simulate(
                 retries += 1
                 continue
             if check:  # the energy from the run's start: UNSTABLE when it grew
-                e0 = e0 if pieces else float(sol.stats["energy_start"])
-                if float(sol.stats["energy_end"]) > e0 + slack:
+                e0 = e0 if pieces else float(_energy(scene, st))
+                e1 = float(_energy(scene, sol.final))
+                if e1 > e0 + slack:
                     status = status | Status.UNSTABLE
-                    sol = eqx.tree_at(lambda s: s.stats, sol, dict(sol.stats, energy_start=e0))
+                energies = dict(energy_start=e0, energy_end=e1)
+                sol = eqx.tree_at(lambda s: s.stats, sol, dict(sol.stats, **energies))
             _raise_on(status, sol, h, scene)
             pieces.append((float(st.t), chunk_t1, sol))
             done += n
@@ -780,7 +783,10 @@ def _energy_slack(scene: Scene, state: State) -> Float[Array, ""]:
     return 0.05 * d * jnp.maximum(weight, 1e-300) + 0.05 * kinetic_energy(scene, state.v) + 1e-12
 
 
-def _mechanical_energy(scene: Scene, state: State):
+@eqx.filter_jit
+def _energy(scene: Scene, state: State):
+    """Mechanical energy (J/m) of a state (kinetic, potential, elastic), in a program of its
+    own for simulate's check: the run programs stay those of :func:`solve`."""
     return (
         _m.kinetic_energy(scene, state)
         + _m.potential_energy(scene, state)

@@ -29,11 +29,16 @@ def test_packed_nonzero_equals_jnp_nonzero(n, density, size):
     np.testing.assert_array_equal(_nonzero(two_d, size), want2)
 
 
-def test_capacity_grows_only_what_overflowed():
+def test_capacity_grows_what_overflowed_and_scales_what_it_truncated():
     cap = jb.Capacity(pairs=10, cell=4, contacts=20, candidates=30)
-    grown = cap.grown(pairs_needed=5, cell_needed=9, contacts_needed=20, candidates_needed=31)
-    assert (grown.pairs, grown.contacts) == (10, 20)
-    assert grown.cell >= 9 and grown.candidates >= 31
+    # only the candidates overflowed: nothing upstream of them, the rest stays
+    grown = cap.grown(pairs_needed=5, cell_needed=4, contacts_needed=20, candidates_needed=31)
+    assert (grown.pairs, grown.cell, grown.contacts) == (10, 4, 20) and grown.candidates >= 31
+    # the cells overflowed 2.25x: the pairs, candidates and contacts seen through them were
+    # truncated and are scaled by that ratio (one retry instead of one per stage)
+    grown = cap.grown(pairs_needed=5, cell_needed=9, contacts_needed=9, candidates_needed=14)
+    assert grown.cell >= 9 and grown.pairs >= 12
+    assert grown.contacts >= 21 and grown.candidates >= 32
     assert jb.Capacity(contacts=50).grown(candidates_needed=80).candidates >= 80
 
 

@@ -32,23 +32,23 @@ CHECKED = dict(n_saves=5, chunk_steps=100)  # every simulate call here shares on
 
 
 def test_every_solver_saves_at_the_same_times_in_the_same_layout():
-    scene, state = drop()
+    scene, state = drop()  # n_saves=5: the explicit program is test_chunked_simulate's
     pid = diffrax.PIDController(rtol=1e-3, atol=1e-6, pcoeff=0.3, icoeff=0.3)
     runs = {
-        "explicit": jb.solve(scene, state, 0.03, DT, n_saves=7),
-        "park": jb.solve(scene, state, 0.03, DT, n_saves=7, solver=jb.Park()),
+        "explicit": jb.solve(scene, state, 0.03, DT, n_saves=5),
+        "park": jb.solve(scene, state, 0.03, DT, n_saves=5, solver=jb.Park()),
         "park_adaptive": jb.solve(
-            scene, state, 0.03, DT, n_saves=7, solver=jb.Park(), stepsize_controller=pid
+            scene, state, 0.03, DT, n_saves=5, solver=jb.Park(), stepsize_controller=pid
         ),
         "reference": jb.solve(  # any diffrax solver (Tsit5 compiles fastest)
-            scene, state, 0.03, DT, n_saves=7, solver=diffrax.Tsit5(), stepsize_controller=pid
+            scene, state, 0.03, DT, n_saves=5, solver=diffrax.Tsit5(), stepsize_controller=pid
         ),
-        "park_alias": jb.park_solve(scene, state, 300, DT, n_saves=7)[0],
+        "park_alias": jb.park_solve(scene, state, 300, DT, n_saves=5)[0],
     }
-    grid = 0.0 + DT * np.round(300 * np.arange(1, 8) / 7)
+    grid = 0.0 + DT * np.round(300 * np.arange(1, 6) / 5)
     for name, sol in runs.items():
         np.testing.assert_allclose(np.asarray(sol.ts), grid, rtol=0, atol=1e-15, err_msg=name)
-        assert sol.q.shape == (7, 2, 3) and sol.v.shape == (7, 2, 3), name
+        assert sol.q.shape == (5, 2, 3) and sol.v.shape == (5, 2, 3), name
         assert int(sol.status) == 0, (name, jb.Status.of(sol.status).describe())
         assert float(sol.final.t) == pytest.approx(0.03, abs=1e-15), name
     # the same physics: saved poses agree to the integrators' accuracy (~1e-4 m here)
@@ -71,17 +71,18 @@ def test_a_new_duration_reuses_the_compiled_program():
     scene, state = drop()
     jb.solve(scene, state, 0.010, DT)  # warm
     with count_compiles() as compiles:
-        a = jb.solve(scene, state, 0.012, DT)  # 120 steps: the same power-of-two bucket
+        a = jb.solve(scene, state, 0.012, DT)  # 120 steps: the same max_steps bucket
     assert compiles == [] and float(a.final.t) == pytest.approx(0.012, abs=1e-15)
 
 
 def test_memory_does_not_grow_with_the_number_of_steps():
-    """10^8 steps asked for, 64 allowed: the solve returns at once with STEPS raised (before,
-    a grid of every step was allocated first)."""
+    """10^8 steps asked for, 128 allowed: the solve returns at once with STEPS raised (before,
+    a grid of every step was allocated first). 128 is the bucket of the 100-step runs above:
+    the same program."""
     scene, state = drop()
-    sol = jb.solve(scene, state, 1e4, DT, max_steps=64)
+    sol = jb.solve(scene, state, 1e4, DT, max_steps=128)
     assert jb.Status.STEPS in jb.Status.of(sol.status)
-    assert float(sol.final.t) == pytest.approx(64 * DT)
+    assert float(sol.final.t) == pytest.approx(128 * DT)
 
 
 def test_simulate_refuses_a_step_above_the_stable_step_and_accepts_jax_scalars():

@@ -1,5 +1,7 @@
 """The fill stage: placement without overlap, settling under gravity, one grain to many."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import shapely
@@ -87,6 +89,10 @@ def _block_on(grains, walls, params, x0, x1, thickness=0.03):
     y0, y1 = top + 1e-3, top + 1e-3 + thickness
     block = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
     scene, q0 = jb.make_scene(grains + [block], walls, params=params, allow_overlap=True)
+    # a cell of the block's size holds every grain under it: room for them from the start
+    # (growing it is simulate's retry, tested in test_simulate.py; here it would compile twice)
+    cell = max(scene.capacity.cell, len(grains) + 4)
+    scene = scene.with_capacity(dataclasses.replace(scene.capacity, cell=cell))
     run = fill(scene, jb.initial_state(scene, q0), t_max=0.6, n_saves=0, accuracy="stable")
     return scene, q0, run  # the stable step: these tests are about contacts, not dissipation
 

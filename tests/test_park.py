@@ -284,8 +284,8 @@ def test_runs_through_solve_and_park_solve():
     via_solve = jb.solve(scene, park_state(scene, state, dt), n * dt, dt, solver=Park())
     np.testing.assert_allclose(via_solve.final.q, plain.final.q, rtol=0, atol=1e-15)
     assert isinstance(via_solve.final.contacts, jb.ParkState)
-    half = jb.solve(scene, state, (n // 2) * dt, dt, solver=Park(), max_steps=64)
-    rest = jb.solve(scene, half.final, (n - n // 2) * dt, dt, solver=Park(), max_steps=64)
+    half = jb.solve(scene, state, (n // 2) * dt, dt, solver=Park())  # the same program
+    rest = jb.solve(scene, half.final, (n - n // 2) * dt, dt, solver=Park())  # the same program
     np.testing.assert_allclose(rest.final.q, plain.final.q, rtol=0, atol=1e-13)
 
 

@@ -67,7 +67,8 @@ def _restitution_in_the_simulator(beta, corner, dt):
     scene, q0 = _impact_scene(beta, corner)
     v0 = jnp.zeros_like(q0).at[0, 1].set(-V_IN)
     t_end = 1e-4 / V_IN + 12.0 / float(scene.params.k_c)
-    sol = jb.solve(scene, jb.initial_state(scene, q0, v0), t_end, dt)
+    # one max_steps for every dt here: one program
+    sol = jb.solve(scene, jb.initial_state(scene, q0, v0), t_end, dt, max_steps=8192)
     assert int(sol.status) == 0
     return float(sol.final.v[0, 1]) / V_IN
 
