@@ -1,11 +1,38 @@
-"""Shared test settings: float64 everywhere (set at import time, before any array exists)."""
+"""Shared test settings: float64 everywhere (set at import time, before any array exists),
+and one persistent compilation cache per test session, shared by the pytest-xdist workers
+(and the subprocesses tests start), so that a program compiled by one module is loaded, not
+compiled again, by another. The cache lives in a temporary folder removed at the end of the
+session; ``JAX_COMPILATION_CACHE_DIR`` set by the caller is used as it is."""
 
-import jax
+import os
+import shutil
+import tempfile
+
+_OWN_CACHE = None
+_USE_CACHE = os.environ.get("JAXBALLAST_TEST_CACHE", "1") != "0"
+if _USE_CACHE and "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the controller (or a single process)
+    _OWN_CACHE = tempfile.mkdtemp(prefix="jaxballast-test-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE  # workers inherit it
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+if _USE_CACHE:
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+
+def pytest_unconfigure(config):
+    """Remove the session's cache (only the process that made it does)."""
+    if _OWN_CACHE is not None and os.environ.get("PYTEST_XDIST_WORKER") is None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 @pytest.fixture

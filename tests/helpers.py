@@ -108,15 +108,16 @@ def square_on(x, y_bottom, width) -> np.ndarray:
 
 @contextlib.contextmanager
 def count_compiles(name: str = ""):
-    """Count the backend compilations inside the block of functions whose name contains
-    `name` (a list of their names, one per compile)."""
+    """Count the programs built inside the block (lowered to MLIR: then compiled, or loaded
+    from the persistent compilation cache) of functions whose name contains `name` (a list
+    of their names, one per program)."""
     import jax
 
     seen = []
 
     def listen(event, duration, **kw):
         fun = str(kw.get("fun_name", ""))
-        if event == "/jax/core/compile/backend_compile_duration" and name in fun:
+        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration" and name in fun:
             seen.append(fun)
 
     jax.monitoring.register_event_duration_secs_listener(listen)
