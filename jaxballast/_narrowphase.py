@@ -385,18 +385,14 @@ def candidate_hits(
     table = _edge_table(world)
     first = jnp.ones_like(valid) if first is None else first
 
-    def block(args):
+    def one(args):
         owner, other, vertex, valid, first = args
         x, b_a, e_a = world.p[owner, vertex], world.b[owner, vertex], world.e[owner, vertex]
         valid_a = world.vmask[owner, vertex] & valid
+        rows = _from_table(table[other])  # one gather of (V, 15) rows
+        return _vertex_hit(x, b_a, e_a, valid_a, rows, config, gap, first)
 
-        def one(x, b_a, e_a, ok, rows, first):
-            return _vertex_hit(x, b_a, e_a, ok, _from_table(rows), config, gap, first)
-
-        rows = table[other]  # one gather of (k, V, 15) rows
-        return jax.vmap(one)(x, b_a, e_a, valid_a, rows, first)
-
-    return _in_blocks(block, (owner, other, vertex, valid, first)).masked(valid)
+    return _in_blocks(one, (owner, other, vertex, valid, first)).masked(valid)
 
 
 def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 15"]:
@@ -425,9 +421,9 @@ _BLOCK = 2048
 
 
 def _in_blocks(fn, args):
-    """``fn`` over the leading axis of ``args`` in blocks of ``_BLOCK`` rows (``lax.map``)."""
-    k = args[0].shape[0]
-    if k <= _BLOCK:
-        return fn(args)
-    parts = [fn(tuple(a[i : i + _BLOCK] for a in args)) for i in range(0, k, _BLOCK)]
-    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+    """``fn`` of one row, vmapped over the leading axis of ``args``; beyond ``_BLOCK`` rows in
+    blocks of ``_BLOCK`` (``lax.map`` with ``batch_size``: a loop over the blocks, so the
+    program holds the test once, plus once for a remainder, whatever the capacity)."""
+    if args[0].shape[0] <= _BLOCK:
+        return jax.vmap(fn)(args)
+    return jax.lax.map(fn, args, batch_size=_BLOCK)

@@ -10,7 +10,9 @@ import tempfile
 
 _OWN_CACHE = None
 _USE_CACHE = os.environ.get("JAXBALLAST_TEST_CACHE", "1") != "0"
-if _USE_CACHE and "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the controller (or a single process)
+if (
+    _USE_CACHE and "JAX_COMPILATION_CACHE_DIR" not in os.environ
+):  # the controller (or a single process)
     _OWN_CACHE = tempfile.mkdtemp(prefix="jaxballast-test-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE  # workers inherit it
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")

@@ -20,6 +20,7 @@ import pytest
 import shapely
 from helpers import random_convex_polygon, random_nonconvex_polygon, to_shapely, turn_cross
 
+from jaxballast import _narrowphase
 from jaxballast._config import Params, PhysicsConfig
 from jaxballast._forces import normal_force
 from jaxballast._geometry import (
@@ -29,7 +30,7 @@ from jaxballast._geometry import (
     validate_polygon,
     vertex_tables,
 )
-from jaxballast._narrowphase import _take, pair_hits, to_world, vertex_hits
+from jaxballast._narrowphase import _take, candidate_hits, pair_hits, to_world, vertex_hits
 
 pytestmark = pytest.mark.usefixtures("strict_promotion")  # conftest.py: float64 on, strict
 
@@ -787,3 +788,28 @@ def test_pair_hits_vmaps_over_a_batch_of_poses():
     depth = np.asarray(batched.depth[:, 0]).max(axis=(1, 2))
     np.testing.assert_allclose(depth, [2.0**-8, 2.0**-9, 2.0**-10, 0.0], rtol=0, atol=1e-15)
     assert np.asarray(batched.active).sum(axis=(2, 3)).tolist() == [[2, 0, 0, 0]] * 3 + [[0] * 4]
+
+
+def test_candidate_hits_in_blocks_equal_pair_hits_slot_by_slot():
+    """The compact path on every slot of the 240 shallow pairs (240 x 2 x 16 = 7680 rows, in
+    blocks of ``_BLOCK`` with a remainder) gives the numbers :func:`pair_hits` gives, bit for
+    bit, with the approach gap on."""
+    batch, gap = _shallow_batch(), 1e-4
+    world = to_world(batch.shapes, batch.q)
+    pairs, v = batch.idx.shape[0], V
+    p, d, k = (a.reshape(-1) for a in np.meshgrid(np.arange(pairs), [0, 1], np.arange(v),
+                                                   indexing="ij"))  # fmt: skip
+    idx = np.asarray(batch.idx)
+    owner, other = idx[p, d], idx[p, 1 - d]
+    assert owner.size > _narrowphase._BLOCK and owner.size % _narrowphase._BLOCK
+    valid = np.asarray(batch.mask)[p]
+    got = jax.jit(candidate_hits, static_argnames="config")(
+        world, jnp.asarray(owner), jnp.asarray(other), jnp.asarray(k), jnp.asarray(valid),
+        config=EXIT, gap=gap, first=jnp.asarray(d == 0),
+    )  # fmt: skip
+    want = jax.jit(pair_hits, static_argnames="config")(world, batch.idx, batch.mask, EXIT, gap)
+    assert int(np.sum(want.active)) > pairs // 2  # the batch does touch
+    for field in ("active", "edge", "depth", "ratio", "deep"):
+        a = np.asarray(getattr(got, field))
+        b = np.asarray(getattr(want, field)).reshape(-1)
+        np.testing.assert_array_equal(a, b, err_msg=field)
