@@ -20,28 +20,44 @@ __all__ = ["Motion", "box_polygons", "box_interior"]
 
 
 class Motion(eqx.Module):
-    r"""Sinusoidal prescribed motion of the boundary bodies about their reference poses:
+    r"""Sinusoidal prescribed motion of the boundary bodies about their reference poses,
+    switched on at `t_start`, off at `t_end`, with a smooth ramp of the amplitude at both ends:
 
-    .. math::  q_b(t) = q_b^0 + s(t)\,A_b \sin(2\pi\nu_b (t - t_0) + \varphi_b),\quad
-               s(t) = [t \ge t_0]
+    .. math::  q_b(t) = q_b^0 + s(t)\,A_b \odot \sin(2\pi\nu_b (t - t_0) + \varphi_b)
+
+    per axis ``(x, y, phi)``, with the envelope ``s(t) = r(t - t_0)\,r(t_1 - t)``,
+    ``r(\tau) = (1 - \cos(\pi \tau / T_r))/2`` for ``0 <= tau < T_r`` (0 before, 1 after;
+    a step when ``T_r = 0``). The velocity is the exact derivative,
+    ``s A \omega \cos(.) + s' A \sin(.)``: continuous through the ramps (a step in velocity
+    at the ends when ``T_r = 0``). A phase per axis gives elliptical motion (``x`` and ``y``
+    a quarter period apart: an ellipse of semi-axes ``A_x``, ``A_y``).
 
     **Fields:** `pose0` ``(B, 3)`` reference poses (m, m, rad); `amplitude` ``(B, 3)`` (m, m,
-    rad); `frequency` ``(B,)`` (Hz); `phase` ``(B,)`` (rad); `t_start` ``()`` (s). With zero
-    amplitude (the default) the boundaries are fixed.
+    rad); `frequency` ``(B,)`` (Hz); `phase` ``(B, 3)`` (rad, per axis); `t_start`, `t_end`
+    ``()`` (s); `ramp` ``()`` (s). With zero amplitude (the default) the boundaries are fixed.
 
     **Arguments:** `pose0` ``(B, 3)``; `amplitude` ``(B, 3)`` or ``(3,)`` (the same for every
-    body; default zeros); `frequency` and `phase` ``(B,)`` or a scalar (default 0);
-    `t_start` a scalar. Concrete values must be finite, and frequencies >= 0; a wrong shape
-    or value raises a ``ValueError`` naming the field. Traced values pass unchecked.
+    body; default zeros); `frequency` ``(B,)`` or a scalar (default 0); `phase` ``(B, 3)``,
+    ``(1, 3)`` (per axis, every body), ``(B,)`` (per body, every axis: a 1-D phase is
+    always per body) or a scalar (default 0);
+    `t_start` a scalar (default 0); `t_end` a scalar > `t_start` (default ``inf``: never
+    off); `ramp` a scalar >= 0 with ``2 ramp <= t_end - t_start`` (default 0). Concrete
+    values must be finite (`t_end` may be ``inf``), and frequencies >= 0; a wrong shape or
+    value raises a ``ValueError`` naming the field. Traced values pass unchecked.
     """
 
     pose0: Float[Array, "B 3"]
     amplitude: Float[Array, "B 3"]
     frequency: Float[Array, " B"]
-    phase: Float[Array, " B"]
+    phase: Float[Array, "B 3"]
     t_start: Float[Array, ""]
+    t_end: Float[Array, ""]
+    ramp: Float[Array, ""]
 
-    def __init__(self, pose0, amplitude=None, frequency=None, phase=None, t_start=0.0):
+    def __init__(
+        self, pose0, amplitude=None, frequency=None, phase=None, t_start=0.0, t_end=math.inf,
+        ramp=0.0,
+    ):  # fmt: skip
         pose0 = _as_float_array("Motion.pose0", pose0)
         if pose0.ndim != 2 or pose0.shape[1] != 3:
             raise ValueError(f"Motion.pose0 must have shape (B, 3); got {pose0.shape}")
@@ -50,12 +66,11 @@ class Motion(eqx.Module):
         self.pose0 = pose0
         self.amplitude = _field("amplitude", amplitude, (nb, 3), "finite (m, m, rad)")
         self.frequency = _field("frequency", frequency, (nb,), "finite and >= 0 (Hz)", low=0.0)
-        self.phase = _field("phase", phase, (nb,), "finite (rad)")
-        t = _as_float_array("Motion.t_start", t_start)
-        if t.shape != ():
-            raise ValueError(f"Motion.t_start must be a scalar (s); got shape {t.shape}")
-        _check_values("Motion.t_start", t, "finite (s)")
-        self.t_start = t
+        self.phase = _phase(phase, nb)
+        self.t_start = _scalar("t_start", t_start, "finite (s)")
+        self.t_end = _scalar("t_end", t_end, "a time (s) or inf", finite=False)
+        self.ramp = _scalar("ramp", ramp, "finite and >= 0 (s)", low=0.0)
+        _check_window(self.t_start, self.t_end, self.ramp)
 
     def moves(self) -> bool | None:
         """Whether the boundaries move: True when any amplitude is non-zero, False when all
@@ -63,18 +78,84 @@ class Motion(eqx.Module):
         amp = concrete_array("Motion.amplitude", self.amplitude)
         return None if amp is None else bool(np.any(amp != 0.0))
 
+    def envelope(self, t: Float[Array, ""]) -> tuple[Float[Array, ""], Float[Array, ""]]:
+        """The amplitude envelope ``s(t)`` (0 to 1) and its rate ``s'(t)`` (1/s)."""
+        r, dr = _rise(t - self.t_start, self.ramp)
+        f, df = _rise(self.t_end - t, self.ramp)
+        return r * f, dr * f - r * df
+
     def __call__(self, t: Float[Array, ""]) -> tuple[Float[Array, "B 3"], Float[Array, "B 3"]]:
         """Poses and velocities ``(B, 3)`` at time ``t`` (s)."""
-        on = (t >= self.t_start).astype(self.pose0.dtype)
-        w = 2.0 * math.pi * self.frequency
+        s, ds = self.envelope(jnp.asarray(t, self.pose0.dtype))
+        w = (2.0 * math.pi * self.frequency)[:, None]
         arg = w * (t - self.t_start) + self.phase
-        q = self.pose0 + on * self.amplitude * jnp.sin(arg)[:, None]
-        v = on * self.amplitude * (w * jnp.cos(arg))[:, None]
+        sin, cos = jnp.sin(arg), jnp.cos(arg)
+        q = self.pose0 + s * self.amplitude * sin
+        v = self.amplitude * (s * w * cos + ds * sin)
         return q, v
 
     def at_rest(self) -> tuple[Float[Array, "B 3"], Float[Array, "B 3"]]:
         """The reference poses and zero velocities (used when moving boundaries are off)."""
         return self.pose0, jnp.zeros_like(self.pose0)
+
+
+def _phase(value, nb: int):
+    """`phase` as ``(B, 3)``: a scalar for all, ``(B,)`` per body (every axis), ``(B, 3)`` or
+    ``(1, 3)`` per body and axis."""
+    if value is None:
+        return jnp.zeros((nb, 3))
+    arr = _as_float_array("Motion.phase", value)
+    if arr.shape not in ((), (nb,), (nb, 3), (1, 3)):
+        raise ValueError(
+            f"Motion.phase must have shape (), ({nb},) (per body) or ({nb}, 3) or (1, 3) (per "
+            f"body and axis) for {nb} boundary bodies; got {arr.shape}"
+        )
+    _check_values("Motion.phase", arr, "finite (rad)")
+    return jnp.broadcast_to(arr[:, None] if arr.shape == (nb,) else arr, (nb, 3))
+
+
+def _rise(tau, ramp):
+    """``r(tau)`` and ``r'(tau)`` of the half-cosine ramp of length `ramp` (s): 0 for
+    ``tau < 0``, 1 from ``tau = ramp`` on (a step at 0 when ``ramp = 0``). ``tau`` may be
+    ``inf``; no branch produces a non-finite value."""
+    smooth = ramp > 0.0
+    length = jnp.where(smooth, ramp, 1.0)
+    x = jnp.clip(tau, 0.0, length) / length
+    r = jnp.where(smooth, 0.5 * (1.0 - jnp.cos(math.pi * x)), (tau >= 0.0).astype(x.dtype))
+    inside = smooth & (tau > 0.0) & (tau < length)
+    dr = jnp.where(inside, 0.5 * math.pi / length * jnp.sin(math.pi * x), 0.0)
+    return r, dr
+
+
+def _scalar(name: str, value, what: str, low: float | None = None, finite: bool = True):
+    owner = f"Motion.{name}"
+    arr = _as_float_array(owner, value)
+    if arr.shape != ():
+        raise ValueError(f"{owner} must be a scalar (s); got shape {arr.shape}")
+    a = concrete_array(owner, arr)
+    if a is not None:
+        ok = np.isfinite(a) if finite else ~np.isnan(a) & (a > -np.inf)
+        if low is not None:
+            ok &= a >= low
+        if not np.all(ok):
+            raise ValueError(f"{owner} must be {what}; got {first_bad(a, ok)}")
+    return arr
+
+
+def _check_window(t_start, t_end, ramp) -> None:
+    """`t_end` after `t_start` and room for both ramps (concrete values only)."""
+    vals = [concrete_array(f"Motion.{n}", x) for n, x in (("t_start", t_start),
+            ("t_end", t_end), ("ramp", ramp))]  # fmt: skip
+    if any(v is None for v in vals):
+        return
+    t0, t1, r = (float(v) for v in vals)
+    if not t1 > t0:
+        raise ValueError(f"Motion.t_end must be after t_start = {t0:g} s; got {t1:g} s")
+    if 2.0 * r > t1 - t0:
+        raise ValueError(
+            f"Motion.ramp must be at most (t_end - t_start) / 2 = {(t1 - t0) / 2:g} s (a ramp "
+            f"up and a ramp down); got {r:g} s"
+        )
 
 
 def _as_float_array(owner: str, value):

@@ -421,8 +421,8 @@ def _check_shapes(path, scene: Scene, state):
         lead = (n_bodies, n_vertices)[: max(1, min(2, np.ndim(a)))]
         expect(f"scene.shapes.{f.name}", a, lead + (None,) * max(0, np.ndim(a) - len(lead)))
     b = n_bodies - n
-    motion = {"pose0": (b, 3), "amplitude": (b, 3), "frequency": (b,), "phase": (b,)}
-    for name, shape in (motion | {"t_start": ()}).items():
+    motion = {"pose0": (b, 3), "amplitude": (b, 3), "frequency": (b,), "phase": (b, 3)}
+    for name, shape in (motion | {"t_start": (), "t_end": (), "ramp": ()}).items():
         if hasattr(scene.motion, name):
             expect(f"scene.motion.{name}", getattr(scene.motion, name), shape)
     for f in dataclasses.fields(scene.params):

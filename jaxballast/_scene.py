@@ -101,13 +101,17 @@ class Scene(eqx.Module):
             p = eqx.tree_at(lambda x, k=k: getattr(x, k), p, jnp.asarray(val, dtype=float))
         return eqx.tree_at(lambda s: s.params, self, p)
 
-    def with_motion(self, amplitude=None, frequency=None, phase=None, t_start=None) -> Scene:
+    def with_motion(
+        self, amplitude=None, frequency=None, phase=None, t_start=None, t_end=None, ramp=None
+    ) -> Scene:
         """The same scene with another sinusoidal boundary motion about its own reference
         poses (``motion.pose0``, the boundary centroids :func:`make_scene` computed).
 
-        **Arguments** (each None keeps the current value): `amplitude` ``(B, 3)`` or ``(3,)``
-        (m, m, rad); `frequency` ``(B,)`` or a scalar (Hz, >= 0); `phase` ``(B,)`` or a
-        scalar (rad); `t_start` a scalar (s). Values may be traced.
+        **Arguments** (each None keeps the current value; see :class:`Motion`): `amplitude`
+        ``(B, 3)`` or ``(3,)`` (m, m, rad); `frequency` ``(B,)`` or a scalar (Hz, >= 0);
+        `phase` ``(B,)`` (per body), ``(B, 3)`` or ``(1, 3)`` (per axis) or a scalar (rad);
+        `t_start`, `t_end` (s) and `ramp` (s, the amplitude's rise and fall) scalars. Values
+        may be traced.
 
         The configuration follows the motion: a non-zero (or traced) amplitude sets
         ``moving_boundaries=True``; with zero amplitude the current setting is kept (a
@@ -119,6 +123,8 @@ class Scene(eqx.Module):
             m.frequency if frequency is None else frequency,
             m.phase if phase is None else phase,
             m.t_start if t_start is None else t_start,
+            m.t_end if t_end is None else t_end,
+            m.ramp if ramp is None else ramp,
         )
         config = self.config
         if motion.moves() is not False and not config.moving_boundaries:

@@ -44,6 +44,88 @@ def test_motion_velocity_is_the_time_derivative_of_the_pose():
     np.testing.assert_array_equal(v, 0.0)
 
 
+def _ramped():
+    """Two bodies: body 0 on an ellipse (x and y a quarter period apart), body 1 rocking
+    (y and phi); on from 0.01 s to 0.09 s with 0.02 s ramps."""
+    return jb.Motion(
+        jnp.array([[0.1, 0.0, 0.0], [0.3, 0.2, 0.5]]),
+        amplitude=jnp.array([[0.002, 0.001, 0.0], [0.0, 0.003, 0.01]]),
+        frequency=jnp.array([50.0, 30.0]),
+        phase=jnp.array([[0.0, np.pi / 2, 0.0], [0.0, 0.4, 1.3]]),
+        t_start=0.01, t_end=0.09, ramp=0.02,
+    )  # fmt: skip
+
+
+def test_ramped_motion_velocity_is_the_derivative_and_everything_is_continuous():
+    """Through the ramps, the plateau and outside the window: v = dq/dt (forward-mode AD of
+    the pose); the pose and the velocity are continuous at the four corners of the envelope;
+    before t_start and after t_end the bodies rest at their reference poses."""
+    motion = _ramped()
+    pose = jax.jit(lambda t: motion(t)[0])
+    ts = jnp.linspace(0.0, 0.1, 101) + 1.234e-4  # off the corners
+    q, v = jax.vmap(motion)(ts)
+    dq = jax.vmap(jax.jacfwd(pose))(ts)
+    np.testing.assert_allclose(v, dq, rtol=1e-10, atol=1e-12)
+    for corner in (0.01, 0.03, 0.07, 0.09):
+        (qa, va), (qb, vb) = motion(jnp.asarray(corner - 1e-9)), motion(jnp.asarray(corner + 1e-9))
+        np.testing.assert_allclose(qa, qb, rtol=0, atol=1e-8)  # |v| < 1 m/s over 2e-9 s
+        np.testing.assert_allclose(va, vb, rtol=0, atol=1e-5)  # |a| 1e-9 s: |dv| < 1e-5
+    for t in (0.005, 0.0999, 1.0):
+        q, v = motion(jnp.asarray(t))
+        np.testing.assert_array_equal(q, motion.pose0)
+        np.testing.assert_array_equal(v, 0.0)
+    s, ds = motion.envelope(jnp.asarray(0.02))  # half way up the ramp
+    assert float(s) == pytest.approx(0.5) and float(ds) == pytest.approx(np.pi / 2 / 0.02)
+
+
+def test_a_quarter_period_phase_gives_an_ellipse_on_the_plateau():
+    motion = _ramped()
+    q, _ = jax.vmap(motion)(jnp.linspace(0.03, 0.07, 57))
+    x, y = (np.asarray(q[:, 0, k] - motion.pose0[0, k]) for k in (0, 1))
+    np.testing.assert_allclose((x / 0.002) ** 2 + (y / 0.001) ** 2, 1.0, rtol=1e-12)
+    assert x.min() < -0.0019 and x.max() > 0.0019  # it goes all the way round
+
+
+def test_default_window_is_the_plain_switched_on_sine():
+    """No ramp and no end: ``q0 + [t >= t0] A sin(2 pi nu (t - t0) + phi)`` (the motion
+    before ramps existed); a 1-D phase is per body, on every axis."""
+    motion = jb.Motion(jnp.zeros((3, 3)), jnp.array([0.001, 0.002, 0.003]), 40.0,
+                       phase=jnp.array([0.0, 1.0, 2.0]), t_start=0.01)  # fmt: skip
+    np.testing.assert_array_equal(motion.phase, np.repeat([[0.0], [1.0], [2.0]], 3, axis=1))
+    for t in (0.0, 0.0099, 0.01, 0.3, 12.5):
+        arg = 2 * np.pi * 40.0 * (t - 0.01) + np.array([0.0, 1.0, 2.0])[:, None]
+        want = (t >= 0.01) * np.array([0.001, 0.002, 0.003]) * np.sin(arg)
+        np.testing.assert_allclose(motion(jnp.asarray(t))[0], want, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(t_start=0.1, t_end=0.1), r"Motion\.t_end must be after t_start"),
+        (dict(t_end=np.nan), r"Motion\.t_end"),
+        (dict(ramp=-0.01), r"Motion\.ramp must be finite and >= 0"),
+        (dict(t_end=0.1, ramp=0.06), r"Motion\.ramp must be at most .* = 0\.05 s"),
+        (dict(phase=np.zeros(3)), r"Motion\.phase must have shape .* for 2 boundary bodies"),
+        (dict(phase=np.zeros((2, 2))), r"Motion\.phase must have shape"),
+        (dict(t_end=[1.0, 2.0]), r"Motion\.t_end must be a scalar"),
+    ],
+)
+def test_motion_window_and_phase_are_checked(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        jb.Motion(jnp.zeros((2, 3)), **kwargs)
+
+
+def test_with_motion_sets_the_window():
+    scene, _ = jb.make_scene([np.array([[0.1, 0.01], [0.14, 0.01], [0.14, 0.05], [0.1, 0.05]])],
+                             jb.box_polygons(0.3, 0.2, 0.02))  # fmt: skip
+    moving = scene.with_motion(amplitude=[0.0, 0.001, 0.0], frequency=40.0, t_end=0.5, ramp=0.1)
+    assert float(moving.motion.t_end) == 0.5 and float(moving.motion.ramp) == 0.1
+    later = moving.with_motion(phase=[[0.0, 1.0, 0.0]])  # None keeps the window
+    assert float(later.motion.ramp) == 0.1 and later.motion.phase.shape == (3, 3)
+    with pytest.raises(ValueError, match=r"Motion\.ramp"):
+        moving.with_motion(ramp=0.3)
+
+
 def test_box_interior_is_what_box_polygons_enclose():
     interior = jb._boundaries.box_interior(1.0, 0.5, x0=0.2, y0=-0.1)
     assert interior == pytest.approx((0.2, -0.1, 1.2, 0.4))

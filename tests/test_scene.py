@@ -234,7 +234,7 @@ def test_with_motion_moves_the_scene_about_its_own_poses():
     assert float(moving.motion.t_start) == 0.01
     later = moving.with_motion(phase=np.array([0.0, 1.0, 2.0]))  # None keeps the rest
     np.testing.assert_array_equal(later.motion.amplitude, moving.motion.amplitude)
-    np.testing.assert_array_equal(later.motion.phase, [0.0, 1.0, 2.0])
+    np.testing.assert_array_equal(later.motion.phase, np.repeat([[0.0], [1.0], [2.0]], 3, 1))
     with pytest.raises(ValueError, match=r"PhysicsConfig\.moving_boundaries=False"):
         moving.with_config(moving_boundaries=False)
     assert moving.with_config(friction="none").config.moving_boundaries is True
