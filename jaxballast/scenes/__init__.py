@@ -1,8 +1,13 @@
 """Scene builders shared by the CLI, tests, benchmarks and notebooks."""
 
+from ._compact import Compaction as Compaction
+from ._compact import Vibration as Vibration
+from ._compact import compact as compact
 from ._fill import FillSpec as FillSpec
 from ._fill import fill as fill
 from ._fill import fill_scene as fill_scene
 from ._fill import place_above as place_above
 
-__all__ = ["FillSpec", "fill_scene", "fill", "place_above"]
+__all__ = [
+    "FillSpec", "fill_scene", "fill", "place_above", "Vibration", "Compaction", "compact",
+]  # fmt: skip

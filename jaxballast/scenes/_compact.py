@@ -1,0 +1,147 @@
+"""The compaction stage: vibrate some boundaries of a settled bed (horizontally, vertically or
+both, elliptical by phase), with a ramp of the amplitude up and down, then let the bed come to
+rest with the boundaries back at their reference poses; report settlement and porosity."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .. import metrics
+from .._scene import Scene
+from .._simulate import simulate
+from .._state import Run, Settle, State
+from .._timestep import DEFAULT_ACCURACY, step_for
+
+__all__ = ["Vibration", "Compaction", "compact"]
+
+_G = 9.81  # m/s^2, for the peak acceleration ratio only
+
+
+@dataclasses.dataclass(frozen=True)
+class Vibration:
+    """A sinusoidal vibration of some boundary bodies.
+
+    **Fields:** `bodies`: indices of the vibrating boundary bodies (0 is a box's base, 1 and 2
+    its left and right walls; :func:`jaxballast.box_polygons`); `amplitude` ``(A_x, A_y)``
+    (m, >= 0, not both 0); `frequency` (Hz, > 0); `phase` ``(phi_x, phi_y)`` (rad; a quarter
+    period apart gives an ellipse); `duration` (s, > 0) of the vibration including both ramps;
+    `ramp` (s, ``0 <= ramp <= duration / 2``) of the amplitude's rise and fall.
+    """
+
+    bodies: tuple[int, ...] = (0,)
+    amplitude: tuple[float, float] = (0.0, 0.5e-3)
+    frequency: float = 35.0
+    phase: tuple[float, float] = (0.0, 0.0)
+    duration: float = 0.5
+    ramp: float = 0.05
+
+    def __post_init__(self):
+        bodies = tuple(self.bodies)
+        if not bodies or not all(isinstance(b, int) and b >= 0 for b in bodies):
+            raise ValueError(f"Vibration.bodies must be boundary indices >= 0; got {self.bodies!r}")
+        if len(set(bodies)) != len(bodies):
+            raise ValueError(f"Vibration.bodies must not repeat a body; got {self.bodies!r}")
+        object.__setattr__(self, "bodies", bodies)
+        for name in ("amplitude", "phase"):
+            pair = tuple(float(x) for x in getattr(self, name))
+            if len(pair) != 2 or not all(math.isfinite(x) for x in pair):
+                raise ValueError(f"Vibration.{name} must be two finite numbers (x, y); got "
+                                 f"{getattr(self, name)!r}")  # fmt: skip
+            object.__setattr__(self, name, pair)
+        if min(self.amplitude) < 0 or max(self.amplitude) == 0:
+            raise ValueError(
+                f"Vibration.amplitude must be >= 0 (m) and not both 0; got {self.amplitude!r}"
+            )
+        if not (math.isfinite(self.frequency) and self.frequency > 0):
+            raise ValueError(f"Vibration.frequency must be > 0 (Hz); got {self.frequency!r}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"Vibration.duration must be > 0 (s); got {self.duration!r}")
+        if not (math.isfinite(self.ramp) and 0 <= self.ramp <= 0.5 * self.duration):
+            raise ValueError(
+                f"Vibration.ramp must be in [0, duration / 2] = [0, {0.5 * self.duration:g}] s; "
+                f"got {self.ramp!r}"
+            )
+
+    @property
+    def peak_acceleration(self) -> float:
+        """``Gamma = A (2 pi nu)^2 / g`` of the larger amplitude (-): the usual measure of a
+        vibration's strength (a bed lifts off a vertically vibrated base above 1)."""
+        return max(self.amplitude) * (2 * math.pi * self.frequency) ** 2 / _G
+
+
+@dataclasses.dataclass(frozen=True)
+class Compaction:
+    """What :func:`compact` returns: the run (vibration and rest, one save grid), the bed
+    height and porosity (of the library's bed region, :func:`jaxballast.metrics.bed_region`)
+    before and after, and the settlement ``height_before - height_after`` (m)."""
+
+    run: Run
+    height_before: float
+    height_after: float
+    porosity_before: float
+    porosity_after: float
+
+    @property
+    def settlement(self) -> float:
+        return self.height_before - self.height_after
+
+
+def compact(
+    scene: Scene,
+    state: State,
+    vibration: Vibration,
+    *,
+    rest: float = 1.0,
+    settle_speed: float = 0.01,
+    dt: float | None = None,
+    accuracy: float | str = DEFAULT_ACCURACY,
+    n_saves: int = 50,
+    progress: bool = False,
+) -> Compaction:
+    """Vibrate the boundary bodies ``vibration.bodies`` of a bed from ``state`` (a settled
+    one, e.g. from :func:`~jaxballast.scenes.fill`), then let it rest until it settles (the
+    kinetic energy of every grain moving at `settle_speed` m/s) or `rest` s after the
+    vibration ended. The vibration starts at ``state.t``; the boundaries are back at their
+    reference poses, at rest, once it ends. Series (porosity, bed height, energies, speeds,
+    reactions) are saved at `n_saves` times. The scene needs a container (the bed region).
+
+    ``dt`` defaults to the step for `accuracy` (:func:`jaxballast.accurate_step`). Raises
+    ``ValueError`` naming the argument for a bad one, before any work."""
+    if not isinstance(vibration, Vibration):
+        raise ValueError(f"compact: vibration must be a Vibration; got {vibration!r}")
+    if getattr(scene, "container", None) is None:
+        raise ValueError("compact: the scene needs a container (make_scene(container=...))")
+    if max(vibration.bodies) >= scene.n_boundaries:
+        raise ValueError(
+            f"Vibration.bodies must be boundary indices < {scene.n_boundaries} for this scene; "
+            f"got {vibration.bodies!r}"
+        )
+    for name, value in (("rest", rest), ("settle_speed", settle_speed)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"compact: {name} must be > 0; got {value!r}")
+    t0 = float(state.t)
+    amplitude = np.zeros((scene.n_boundaries, 3))
+    phase = np.zeros((scene.n_boundaries, 3))
+    for b in vibration.bodies:
+        amplitude[b, :2] = vibration.amplitude
+        phase[b, :2] = vibration.phase
+    shaken = scene.with_motion(
+        amplitude=amplitude, frequency=vibration.frequency, phase=phase, t_start=t0,
+        t_end=t0 + vibration.duration, ramp=vibration.ramp,
+    )  # fmt: skip
+    dt = step_for(shaken, accuracy) if dt is None else dt
+    mass = float(np.asarray(scene.shapes.mass[: scene.n_grains]).sum())
+    settle = Settle(kinetic_energy=0.5 * mass * settle_speed**2, min_time=vibration.duration)
+    run = simulate(
+        shaken, state, vibration.duration + rest, dt, n_saves=n_saves, series=n_saves > 0,
+        settle=settle, progress=progress,
+    )  # fmt: skip
+    before, after = _bed(scene, state), _bed(run.scene, run.final)
+    return Compaction(run, before[0], after[0], before[1], after[1])
+
+
+def _bed(scene: Scene, state: State) -> tuple[float, float]:
+    return float(metrics.bed_height(scene, state)), float(metrics.porosity(scene, state))
