@@ -134,6 +134,18 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     _add_fill_args(fill)
     fill.set_defaults(func=run_fill)
+    run = sub.add_parser(
+        "run", help="run the stages of a TOML scene file",
+        description="Run the stages of a scene file (jaxballast.scenefile: a fill, then "
+        "compactions); print each stage's headline metrics and write metrics.json (the scene "
+        "and every stage's metrics) and state.npz (the final state) to --out.",
+    )  # fmt: skip
+    run.add_argument("scene", type=Path, help="the TOML scene file")
+    run.add_argument("--out", type=Path, default=Path("runs/scene"), help="result folder")
+    run.add_argument("--overwrite", action="store_true", help="replace an existing result")
+    run.add_argument("--float32", action="store_true", help="simulate in float32")
+    run.add_argument("--progress", action="store_true", help="show a progress bar")
+    run.set_defaults(func=run_scene)
     return parser
 
 
@@ -198,17 +210,65 @@ def run_fill(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# The run command
+
+RUN_OUTPUTS = ("metrics.json", "state.npz")
+
+
+def run_scene(args: argparse.Namespace) -> int:
+    """``jaxballast run SCENE.toml``: validate the file and the output folder, run the stages,
+    report, write. **Returns:** exit code."""
+    from . import scenefile
+
+    refuse = lambda m: print(f"jaxballast run: {' '.join(m.splitlines())}", file=sys.stderr) or 2
+    try:
+        sf = scenefile.load(args.scene)
+    except scenefile.SceneFileError as err:
+        return refuse(f"{err} (nothing was run)")
+    problem = _check_out(args.out, args.overwrite, RUN_OUTPUTS)
+    if problem:
+        return refuse(problem)
+    with jax.enable_x64(not args.float32):
+        results = scenefile.run(sf, progress=args.progress)
+        doc = {
+            "scene": sf.source,
+            "stages": [dict(kind=r.kind, **r.metrics) for r in results],
+            "precision": "float32" if args.float32 else "float64",
+            "version": _package_version(),
+        }
+        for r in doc["stages"]:
+            print(" ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}"
+                           for k, v in r.items()))  # fmt: skip
+        last = results[-1].run
+
+        def write(folder: Path, _):
+            from ._io import atomic_write, save
+
+            text = json.dumps(_json_safe(doc), indent=2).encode()
+            atomic_write(folder / "metrics.json", lambda f: f.write(text), False)
+            save(folder / "state.npz", last.scene, last.final, overwrite=False)
+
+        try:
+            _write_outputs(args.out, {}, args.overwrite, write, RUN_OUTPUTS)
+        except OSError as err:
+            return print(f"jaxballast run: could not write to {args.out}: {err} (nothing was "
+                         "written)", file=sys.stderr) or 1  # fmt: skip
+    print(f"wrote {', '.join(str(args.out / n) for n in RUN_OUTPUTS)}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # Checks before the run
 
 
-def _check_out(out: Path, overwrite: bool) -> str | None:
+def _check_out(out: Path, overwrite: bool, names=OUTPUTS) -> str | None:
     """Why the results cannot go to `out` (None if they can): it is not a folder, already
     holds an output (without `overwrite`), or it or the folder the results are first written
     to cannot be written."""
     if out.exists() or out.is_symlink():
         if not out.is_dir():
             return f"--out {out} exists and is not a folder; name a folder for the results"
-        existing = [str(out / name) for name in OUTPUTS if _present(out / name)]
+        existing = [str(out / name) for name in names if _present(out / name)]
         if existing and not overwrite:
             return (
                 f"{out} already holds a result ({', '.join(existing)}); pass --overwrite to "
@@ -468,7 +528,7 @@ def _write_png(path: Path, fig, overwrite: bool):
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=150), overwrite)
 
 
-def _write_outputs(out: Path, result: dict, overwrite: bool):
+def _write_outputs(out: Path, result: dict, overwrite: bool, write=None, names=OUTPUTS):
     """Write the four outputs to the folder `out` as a whole or not at all: they are written
     into a fresh temporary folder next to `out` and moved into place (:func:`_commit`) only
     once all four are complete. On any failure, Ctrl-C included, the temporary folder and
@@ -481,8 +541,8 @@ def _write_outputs(out: Path, result: dict, overwrite: bool):
     done = False
     try:
         os.chmod(tmp, 0o777 & ~umask())  # mkdtemp makes 0700; give a normal folder's mode
-        _write_all(tmp, result)
-        _commit(tmp, target, overwrite)
+        (_write_all if write is None else write)(tmp, result)
+        _commit(tmp, target, overwrite, names)
         done = True
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -520,14 +580,14 @@ def _make_parents(folder: Path) -> list[Path]:
     return made
 
 
-def _commit(tmp: Path, target: Path, overwrite: bool):
+def _commit(tmp: Path, target: Path, overwrite: bool, names=OUTPUTS):
     """Move the complete outputs in `tmp` to `target`. A missing `target` is `tmp` renamed;
     into an existing folder (its other files are kept) the old outputs are first moved aside
     into `tmp`, then the new ones in; if a move fails, the moves done are undone."""
     if not _present(target):
         os.rename(tmp, target)
         return
-    old = [name for name in OUTPUTS if _present(target / name)]
+    old = [name for name in names if _present(target / name)]
     if old and not overwrite:  # appeared while the run went on
         raise FileExistsError(f"{target} now holds {', '.join(old)}; pass --overwrite")
     aside = tmp / ".old"
@@ -537,7 +597,7 @@ def _commit(tmp: Path, target: Path, overwrite: bool):
         for name in old:
             os.replace(target / name, aside / name)
             moved.append(name)
-        for name in OUTPUTS:
+        for name in names:
             os.replace(tmp / name, target / name)
             placed.append(name)
     except BaseException:

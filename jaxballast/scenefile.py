@@ -1,0 +1,276 @@
+"""Scenes as TOML files: a bed (grading, shape statistics, density, box), its contact
+parameters and the stages to run (a fill, then compactions), validated into typed objects
+before any work. Every table and key is known: an unknown one is an error naming it, and a
+bad value is an error naming its key and the allowed range.
+
+.. code-block:: toml
+
+    [bed]                      # jaxballast.scenes.FillSpec
+    n_grains = 300
+    seed = 0
+    density = 2600.0           # kg/m^2 per m thickness
+    # width = 0.8              # inner box width (m); default from the grading
+    # wall_height = 0.6        # m
+
+    [grading]                  # jaxballast.Grading (default: 25-60 mm railway ballast)
+    sieves = [25.0, 31.5, 40.0, 50.0, 60.0]     # mm
+    passing = [0.0, 0.15, 0.45, 0.8, 1.0]
+
+    [contact]                  # jaxballast.Params
+    k_c = 2000.0               # rad/s
+    beta = 0.5
+    friction = 0.6
+
+    [[stage]]
+    kind = "fill"
+    t_max = 3.0                # s
+    accuracy = 0.1             # or "stable"
+
+    [[stage]]
+    kind = "compact"           # jaxballast.scenes.Vibration, then rest
+    bodies = [0]               # 0 the base, 1 and 2 the walls
+    amplitude = [0.0, 0.0005]  # m (x, y)
+    frequency = 35.0           # Hz
+    phase = [0.0, 0.0]         # rad (x, y)
+    duration = 0.5             # s
+    ramp = 0.05                # s
+    rest = 1.0                 # s
+    accuracy = 0.1
+
+    [output]
+    n_saves = 50
+
+:func:`load` reads a file, :func:`parse` a dict (as ``tomllib`` gives it); :func:`run`
+runs the stages in order, each from the state the last one left.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from ._config import Params
+from ._grading import Grading
+from ._timestep import DEFAULT_ACCURACY
+from .scenes import FillSpec, Vibration, compact, fill, fill_scene
+
+__all__ = ["SceneFile", "FillStage", "CompactStage", "load", "parse", "run", "StageResult"]
+
+_TABLES = {"bed", "grading", "contact", "stage", "output"}
+_BED = {f.name for f in dataclasses.fields(FillSpec)} - {"grading"}
+_GRADING = {f.name for f in dataclasses.fields(Grading)}
+_CONTACT = {"k_c", "beta", "friction", "kappa_t", "v_eps", "g"}
+_OUTPUT = {"n_saves"}
+
+
+@dataclasses.dataclass(frozen=True)
+class FillStage:
+    """Pour the bed and let it settle (:func:`jaxballast.scenes.fill`): `t_max` (s, > 0),
+    `accuracy` (a tolerance in (0, 1) or ``"stable"``), `settle_speed` (m/s, > 0)."""
+
+    t_max: float = 3.0
+    accuracy: float | str = DEFAULT_ACCURACY
+    settle_speed: float = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class CompactStage:
+    """Vibrate and rest (:func:`jaxballast.scenes.compact`): the `vibration`, `rest` (s, >
+    0), `accuracy`, `settle_speed` (m/s, > 0)."""
+
+    vibration: Vibration
+    rest: float = 1.0
+    accuracy: float | str = DEFAULT_ACCURACY
+    settle_speed: float = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneFile:
+    """A validated scene file: the bed, the contact parameters, the stages (a fill first,
+    then any compactions), the number of saves per stage and the file's own dict (recorded
+    with a run's results, so that it can be replayed)."""
+
+    bed: FillSpec
+    params: Params
+    stages: tuple[FillStage | CompactStage, ...]
+    n_saves: int
+    source: dict
+
+
+class SceneFileError(ValueError):
+    """A scene file that cannot be run: the message names the file, the key and the range."""
+
+
+def load(path) -> SceneFile:
+    """Read and validate the TOML scene file at `path`."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except tomllib.TOMLDecodeError as err:
+        raise SceneFileError(f"{path}: not valid TOML: {err}") from None
+    except OSError as err:
+        raise SceneFileError(f"{path}: cannot be read: {err.strerror or err}") from None
+    return parse(doc, where=str(path))
+
+
+def parse(doc: dict, where: str = "scene") -> SceneFile:
+    """Validate a scene dict (the structure of the TOML file)."""
+    if not isinstance(doc, dict):
+        raise SceneFileError(f"{where}: expected a table of tables; got {type(doc).__name__}")
+    _known(doc, _TABLES, where)
+    bed = _table(doc, "bed", where)
+    grading = _table(doc, "grading", where)
+    contact = _table(doc, "contact", where)
+    output = _table(doc, "output", where)
+    _known(bed, _BED, f"{where}: [bed]")
+    _known(grading, _GRADING, f"{where}: [grading]")
+    _known(contact, _CONTACT, f"{where}: [contact]")
+    _known(output, _OUTPUT, f"{where}: [output]")
+    grading_obj = _build(Grading, _tuples(grading), f"{where}: [grading]")
+    spec = _build(FillSpec, dict(bed, grading=grading_obj), f"{where}: [bed]")
+    params = _build(Params, contact, f"{where}: [contact]")
+    n_saves = output.get("n_saves", 50)
+    if not (isinstance(n_saves, int) and not isinstance(n_saves, bool) and n_saves >= 0):
+        raise SceneFileError(f"{where}: [output] n_saves must be an integer >= 0; got {n_saves!r}")
+    stages = doc.get("stage", [{"kind": "fill"}])
+    if not isinstance(stages, list) or not stages:
+        raise SceneFileError(f"{where}: [[stage]] must be a list of stage tables")
+    built = tuple(_stage(s, f"{where}: [[stage]] {i + 1}") for i, s in enumerate(stages))
+    if not isinstance(built[0], FillStage) or any(isinstance(s, FillStage) for s in built[1:]):
+        raise SceneFileError(f"{where}: the first stage, and only the first, must be a fill")
+    return SceneFile(spec, params, built, n_saves, doc)
+
+
+def _known(table: dict, keys: set, where: str):
+    unknown = sorted(set(table) - keys)
+    if unknown:
+        raise SceneFileError(
+            f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(keys))})"
+        )
+
+
+def _table(doc: dict, name: str, where: str) -> dict:
+    value = doc.get(name, {})
+    if not isinstance(value, dict):
+        raise SceneFileError(f"{where}: [{name}] must be a table; got {value!r}")
+    return value
+
+
+def _tuples(table: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+
+
+def _build(cls, fields: dict, where: str):
+    """``cls(**fields)`` with its ``ValueError``/``TypeError`` re-raised naming `where`."""
+    try:
+        return cls(**fields)
+    except (ValueError, TypeError) as err:
+        raise SceneFileError(f"{where}: {err}") from None
+
+
+_STAGE_KEYS = {
+    "fill": {"kind", "t_max", "accuracy", "settle_speed"},
+    "compact": {"kind", "rest", "accuracy", "settle_speed"}
+    | {f.name for f in dataclasses.fields(Vibration)},
+}
+
+
+def _stage(table, where: str) -> FillStage | CompactStage:
+    if not isinstance(table, dict):
+        raise SceneFileError(f"{where}: must be a table; got {table!r}")
+    kind = table.get("kind")
+    if kind not in _STAGE_KEYS:
+        raise SceneFileError(f"{where}: kind must be one of {sorted(_STAGE_KEYS)}; got {kind!r}")
+    _known(table, _STAGE_KEYS[kind], f"{where} ({kind})")
+    common = {k: table[k] for k in ("accuracy", "settle_speed") if k in table}
+    _check_common(common, where)
+    if kind == "fill":
+        t_max = table.get("t_max", 3.0)
+        _positive(t_max, "t_max", "s", where)
+        return FillStage(t_max=float(t_max), **common)
+    vib = {k: v for k, v in table.items() if k in {f.name for f in dataclasses.fields(Vibration)}}
+    vibration = _build(Vibration, _tuples(vib), f"{where} (compact)")
+    rest = table.get("rest", 1.0)
+    _positive(rest, "rest", "s", where)
+    return CompactStage(vibration, rest=float(rest), **common)
+
+
+def _positive(value, name: str, unit: str, where: str):
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not (ok and value > 0):
+        raise SceneFileError(f"{where}: {name} must be a number > 0 ({unit}); got {value!r}")
+
+
+def _check_common(common: dict, where: str):
+    if "settle_speed" in common:
+        _positive(common["settle_speed"], "settle_speed", "m/s", where)
+    acc = common.get("accuracy", DEFAULT_ACCURACY)
+    good = acc == "stable" or (
+        isinstance(acc, (int, float)) and not isinstance(acc, bool) and 0 < acc < 1
+    )
+    if not good:
+        raise SceneFileError(
+            f"{where}: accuracy must be a number in (0, 1) or 'stable'; got {acc!r}"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class StageResult:
+    """One stage's outcome: its kind, the run, and its headline metrics (a dict of floats:
+    end time, steps, bed height and porosity, and for a compaction the settlement)."""
+
+    kind: str
+    run: Any
+    metrics: dict
+
+
+def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
+    """Run the stages of `scene_file` in order, each from the state the last left."""
+    from . import metrics
+
+    scene, state, _ = fill_scene(scene_file.bed, scene_file.params)
+    results = []
+    for stage in scene_file.stages:
+        if isinstance(stage, FillStage):
+            out = fill(
+                scene, state, t_max=stage.t_max, settle_speed=stage.settle_speed,
+                n_saves=scene_file.n_saves, progress=progress, series=scene_file.n_saves > 0,
+                accuracy=stage.accuracy,
+            )  # fmt: skip
+            scene, state = out.scene, out.final
+            summary = dict(
+                bed_height=float(metrics.bed_height(scene, state)),
+                porosity=float(metrics.porosity(scene, state)),
+            )
+            results.append(StageResult("fill", out, _headline(out, summary)))
+        else:
+            comp = compact(
+                scene, state, stage.vibration, rest=stage.rest, settle_speed=stage.settle_speed,
+                accuracy=stage.accuracy, n_saves=scene_file.n_saves, progress=progress,
+            )  # fmt: skip
+            out = comp.run
+            scene, state = out.scene, out.final  # the next compaction sets its own motion
+            summary = dict(
+                bed_height=comp.height_after, porosity=comp.porosity_after,
+                settlement=comp.settlement, porosity_before=comp.porosity_before,
+                peak_acceleration=stage.vibration.peak_acceleration,
+            )  # fmt: skip
+            results.append(StageResult("compact", out, _headline(out, summary)))
+    return results
+
+
+def _headline(out, summary: dict) -> dict:
+    sol = out.solution
+    return dict(
+        t_end=float(out.final.t), steps=int(sol.steps), settled=bool(sol.settled),
+        retries=int(out.retries), **summary,
+    )  # fmt: skip

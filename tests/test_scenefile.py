@@ -1,0 +1,132 @@
+"""Scene files (jaxballast/scenefile.py) and ``jaxballast run``: the shipped examples parse,
+unknown keys and bad values are errors naming the key, and a tiny scene runs its fill and
+compaction stages and writes its results with the scene recorded."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxballast as jb
+from jaxballast import cli, scenefile
+from jaxballast.scenefile import CompactStage, FillStage, SceneFileError
+
+EXAMPLES = sorted((Path(jb.__file__).parent / "scenes" / "examples").glob("*.toml"))
+
+TINY = """
+[bed]
+n_grains = 10
+seed = 1
+
+[contact]
+k_c = 2000.0
+friction = 0.6
+
+[[stage]]
+kind = "fill"
+t_max = 0.6
+accuracy = "stable"
+
+[[stage]]
+kind = "compact"
+bodies = [0]
+amplitude = [0.0, 0.0005]
+frequency = 35.0
+duration = 0.1
+ramp = 0.02
+rest = 0.3
+accuracy = "stable"
+
+[output]
+n_saves = 5
+"""
+
+
+def test_every_shipped_example_parses():
+    assert len(EXAMPLES) >= 4
+    for path in EXAMPLES:
+        sf = scenefile.load(path)
+        assert isinstance(sf.stages[0], FillStage), path
+        assert all(isinstance(s, CompactStage) for s in sf.stages[1:]), path
+        assert sf.bed.n_grains == 300 and sf.source["bed"]["n_grains"] == 300
+
+
+def test_values_reach_the_typed_objects():
+    sf = scenefile.parse(_doc(TINY))
+    assert sf.bed.n_grains == 10 and sf.bed.seed == 1 and sf.n_saves == 5
+    assert float(sf.params.k_c) == 2000.0 and float(sf.params.friction) == 0.6
+    fill, comp = sf.stages
+    assert fill.t_max == 0.6 and fill.accuracy == "stable"
+    v = comp.vibration
+    assert v.bodies == (0,) and v.amplitude == (0.0, 0.0005) and v.ramp == 0.02
+    assert comp.rest == 0.3
+
+
+def _doc(text):
+    import tomllib
+
+    return tomllib.loads(text)
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d.update(tools={}), r"unknown key 'tools'"),
+        (lambda d: d["bed"].update(grains=3), r"\[bed\]: unknown key 'grains'"),
+        (lambda d: d["bed"].update(n_grains=0), r"\[bed\]: FillSpec\.n_grains must be"),
+        (lambda d: d["contact"].update(k_c=-1.0), r"\[contact\]: .*k_c"),
+        (lambda d: d["contact"].update(mu=0.3), r"\[contact\]: unknown key 'mu'"),
+        (lambda d: d.update(grading={"passing": [0.0, 0.5]}), r"\[grading\]: .*"),
+        (lambda d: d["stage"][1].update(kind="tamp"), r"\[\[stage\]\] 2: kind must be one of"),
+        (
+            lambda d: d["stage"][1].update(frequency=0.0),
+            r"stage\]\] 2 \(compact\): Vibration\.freq",
+        ),
+        (lambda d: d["stage"][1].update(shake=1), r"stage\]\] 2 \(compact\): unknown key 'shake'"),
+        (lambda d: d["stage"][1].update(ramp=0.06), r"Vibration\.ramp must be in"),
+        (lambda d: d["stage"][0].update(t_max=0), r"\[\[stage\]\] 1: t_max must be a number > 0"),
+        (lambda d: d["stage"][0].update(accuracy=2.0), r"accuracy must be a number in \(0, 1\)"),
+        (lambda d: d["stage"].reverse(), r"the first stage, and only the first, must be a fill"),
+        (lambda d: d["output"].update(n_saves=-1), r"n_saves must be an integer >= 0"),
+    ],
+)
+def test_bad_scene_files_name_the_key(edit, match):
+    doc = _doc(TINY)
+    edit(doc)
+    with pytest.raises(SceneFileError, match=match):
+        scenefile.parse(doc)
+
+
+def test_unreadable_and_malformed_files_name_the_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[bed\nn_grains = 3\n")
+    with pytest.raises(SceneFileError, match=r"bad\.toml: not valid TOML"):
+        scenefile.load(bad)
+    with pytest.raises(SceneFileError, match=r"missing\.toml: cannot be read"):
+        scenefile.load(tmp_path / "missing.toml")
+
+
+def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    out = tmp_path / "result"
+    assert cli.main(["run", str(path), "--out", str(out)]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["scene"] == _doc(TINY)  # replayable from its outputs
+    fill, comp = doc["stages"]
+    assert fill["kind"] == "fill" and fill["settled"] and comp["kind"] == "compact"
+    assert comp["t_end"] >= fill["t_end"] + 0.1  # the vibration's duration at least
+    assert np.isfinite(comp["settlement"]) and 0.0 < comp["porosity"] < 1.0
+    assert comp["peak_acceleration"] == pytest.approx(0.0005 * (2 * np.pi * 35) ** 2 / 9.81)
+    scene, state = jb.load(out / "state.npz")
+    assert scene.n_grains == 10 and float(state.t) == pytest.approx(comp["t_end"])
+    assert "wrote" in capsys.readouterr().out
+    # an existing result is refused before any work (exit 2), and so is a bad file
+    assert cli.main(["run", str(path), "--out", str(out)]) == 2
+    assert "already holds a result" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY.replace("n_grains = 10", "n_grains = 0"))
+    assert cli.main(["run", str(bad), "--out", str(tmp_path / "other")]) == 2
+    assert "FillSpec.n_grains" in capsys.readouterr().err
+    assert not (tmp_path / "other").exists()
