@@ -138,7 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
         "run", help="run the stages of a TOML scene file",
         description="Run the stages of a scene file (jaxballast.scenefile: a fill, then "
         "compactions); print each stage's headline metrics and write metrics.json (the scene "
-        "and every stage's metrics) and state.npz (the final state) to --out.",
+        "and every stage's metrics), series.csv (every stage's series, with a stage column) "
+        "and state.npz (the final state) to --out.",
     )  # fmt: skip
     run.add_argument("scene", type=Path, help="the TOML scene file")
     run.add_argument("--out", type=Path, default=Path("runs/scene"), help="result folder")
@@ -212,7 +213,7 @@ def run_fill(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 # The run command
 
-RUN_OUTPUTS = ("metrics.json", "state.npz")
+RUN_OUTPUTS = ("metrics.json", "series.csv", "state.npz")
 
 
 def run_scene(args: argparse.Namespace) -> int:
@@ -240,12 +241,14 @@ def run_scene(args: argparse.Namespace) -> int:
             print(" ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}"
                            for k, v in r.items()))  # fmt: skip
         last = results[-1].run
+        series = _stage_series(results)
 
         def write(folder: Path, _):
-            from ._io import atomic_write, save
+            from ._io import atomic_write, save, save_series
 
             text = json.dumps(_json_safe(doc), indent=2).encode()
             atomic_write(folder / "metrics.json", lambda f: f.write(text), False)
+            save_series(folder / "series.csv", series)
             save(folder / "state.npz", last.scene, last.final, overwrite=False)
 
         try:
@@ -255,6 +258,19 @@ def run_scene(args: argparse.Namespace) -> int:
                          "written)", file=sys.stderr) or 1  # fmt: skip
     print(f"wrote {', '.join(str(args.out / n) for n in RUN_OUTPUTS)}")
     return 0
+
+
+def _stage_series(results) -> dict[str, np.ndarray]:
+    """The series of every stage one after the other (each led by its initial state's values),
+    with a ``stage`` column (1, 2, ...); only ``t`` and ``stage`` when nothing was saved."""
+    parts = []
+    for k, r in enumerate(results, start=1):
+        part = _series(r.run, r.initial) if r.run.solution.series else {"t": np.array([
+            float(r.initial.t), float(r.run.final.t)])}  # fmt: skip
+        part["stage"] = np.full(len(part["t"]), float(k))
+        parts.append(part)
+    keys = [k for k in parts[0] if all(k in p for p in parts)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
 # --------------------------------------------------------------------------------------------

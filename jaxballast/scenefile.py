@@ -225,12 +225,14 @@ def _check_common(common: dict, where: str):
 
 @dataclasses.dataclass(frozen=True)
 class StageResult:
-    """One stage's outcome: its kind, the run, and its headline metrics (a dict of floats:
-    end time, steps, bed height and porosity, and for a compaction the settlement)."""
+    """One stage's outcome: its kind, the run, its headline metrics (a dict of floats: end
+    time, steps, bed height and porosity, and for a compaction the settlement) and the state
+    it started from."""
 
     kind: str
     run: Any
     metrics: dict
+    initial: Any = None  # the state the stage started from
 
 
 def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
@@ -240,6 +242,7 @@ def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
     scene, state, _ = fill_scene(scene_file.bed, scene_file.params)
     results = []
     for stage in scene_file.stages:
+        start = state
         if isinstance(stage, FillStage):
             out = fill(
                 scene, state, t_max=stage.t_max, settle_speed=stage.settle_speed,
@@ -251,7 +254,7 @@ def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
                 bed_height=float(metrics.bed_height(scene, state)),
                 porosity=float(metrics.porosity(scene, state)),
             )
-            results.append(StageResult("fill", out, _headline(out, summary)))
+            results.append(StageResult("fill", out, _headline(out, summary), start))
         else:
             comp = compact(
                 scene, state, stage.vibration, rest=stage.rest, settle_speed=stage.settle_speed,
@@ -264,7 +267,7 @@ def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
                 settlement=comp.settlement, porosity_before=comp.porosity_before,
                 peak_acceleration=stage.vibration.peak_acceleration,
             )  # fmt: skip
-            results.append(StageResult("compact", out, _headline(out, summary)))
+            results.append(StageResult("compact", out, _headline(out, summary), start))
     return results
 
 

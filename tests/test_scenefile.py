@@ -119,6 +119,13 @@ def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
     assert comp["t_end"] >= fill["t_end"] + 0.1  # the vibration's duration at least
     assert np.isfinite(comp["settlement"]) and 0.0 < comp["porosity"] < 1.0
     assert comp["peak_acceleration"] == pytest.approx(0.0005 * (2 * np.pi * 35) ** 2 / 9.81)
+    series = jb.load_series(out / "series.csv")
+    stage = series["stage"]
+    assert set(stage) == {1.0, 2.0} and np.all(np.diff(stage) >= 0)  # stage after stage
+    assert np.all(np.diff(series["t"]) >= 0) and series["t"][-1] <= comp["t_end"] + 1e-12
+    assert {"porosity", "bed_height", "kinetic_energy", "base_fy"} <= set(series)
+    during = (stage == 2) & (series["t"] < fill["t_end"] + 0.1)
+    assert np.max(series["max_speed"][during]) > 0.02  # the base shook the grains
     scene, state = jb.load(out / "state.npz")
     assert scene.n_grains == 10 and float(state.t) == pytest.approx(comp["t_end"])
     assert "wrote" in capsys.readouterr().out
