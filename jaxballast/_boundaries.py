@@ -132,13 +132,7 @@ def _scalar(name: str, value, what: str, low: float | None = None, finite: bool 
     arr = _as_float_array(owner, value)
     if arr.shape != ():
         raise ValueError(f"{owner} must be a scalar (s); got shape {arr.shape}")
-    a = concrete_array(owner, arr)
-    if a is not None:
-        ok = np.isfinite(a) if finite else ~np.isnan(a) & (a > -np.inf)
-        if low is not None:
-            ok &= a >= low
-        if not np.all(ok):
-            raise ValueError(f"{owner} must be {what}; got {first_bad(a, ok)}")
+    _check_values(owner, arr, what, low, allow_inf=not finite)
     return arr
 
 
@@ -167,13 +161,17 @@ def _as_float_array(owner: str, value):
         ) from err
 
 
-def _check_values(owner: str, arr, what: str, low: float | None = None) -> None:
-    """Raise naming `owner` when a concrete `arr` has a non-finite element (or one below
-    `low`); traced arrays pass."""
+def _check_values(
+    owner: str, arr, what: str, low: float | None = None, allow_inf: bool = False
+) -> None:
+    """Raise naming `owner` when a concrete `arr` has a non-finite element (``+inf`` allowed
+    with `allow_inf`) or one below `low`; traced arrays pass."""
     a = concrete_array(owner, arr)
     if a is None:
         return
-    ok = np.isfinite(a) if low is None else np.isfinite(a) & (a >= low)
+    ok = (~np.isnan(a) & (a > -np.inf)) if allow_inf else np.isfinite(a)
+    if low is not None:
+        ok &= a >= low
     if not np.all(ok):
         raise ValueError(f"{owner} must be {what}; got {first_bad(a, ok)}")
 

@@ -163,9 +163,17 @@ def accurate_step(scene: Scene, tol: float = 0.01) -> float:
 def step_for(scene: Scene, accuracy: float | str = DEFAULT_ACCURACY) -> float:
     """The explicit step (s) for an accuracy request: :func:`accurate_step` at relative
     tolerance `accuracy` in (0, 1), or :func:`~jaxballast.stable_step` for ``"stable"``."""
-    if isinstance(accuracy, str) and accuracy == "stable":
+    check_accuracy(accuracy)
+    if accuracy == "stable":
         return float(np.min(np.asarray(stable_step(scene))))
+    return accurate_step(scene, accuracy)
+
+
+def check_accuracy(accuracy) -> None:
+    """Raise ``ValueError`` naming `accuracy` unless it is a tolerance in (0, 1) or
+    ``"stable"`` (before any work: no scene needed)."""
+    if isinstance(accuracy, str) and accuracy == "stable":
+        return
     number = isinstance(accuracy, (int, float, np.floating)) and not isinstance(accuracy, bool)
     if not (number and 0.0 < accuracy < 1.0):
         raise ValueError(f"accuracy must be a tolerance in (0, 1) or 'stable'; got {accuracy!r}")
-    return accurate_step(scene, accuracy)

@@ -174,10 +174,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 # The fill command
 
 
-def _refuse(message: str) -> int:
-    """Print ``jaxballast fill: message`` (one line) to stderr. **Returns:** exit code 2."""
-    print(f"jaxballast fill: {' '.join(message.splitlines())}", file=sys.stderr)
-    return 2
+def _refuse(message: str, command: str = "fill", code: int = 2) -> int:
+    """Print ``jaxballast COMMAND: message`` (one line) to stderr. **Returns:** `code`."""
+    print(f"jaxballast {command}: {' '.join(message.splitlines())}", file=sys.stderr)
+    return code
 
 
 def run_fill(args: argparse.Namespace) -> int:
@@ -198,7 +198,7 @@ def run_fill(args: argparse.Namespace) -> int:
         result = _simulate_fill(args, scene, state, box, dt)
         _print_metrics(result["metrics"])
         try:
-            _write_outputs(args.out, result, args.overwrite)
+            _write_outputs(args.out, lambda folder: _write_all(folder, result), args.overwrite)
         except OSError as err:
             print(
                 f"jaxballast fill: could not write the result to {args.out}: {err} "
@@ -221,14 +221,13 @@ def run_scene(args: argparse.Namespace) -> int:
     report, write. **Returns:** exit code."""
     from . import scenefile
 
-    refuse = lambda m: print(f"jaxballast run: {' '.join(m.splitlines())}", file=sys.stderr) or 2
     try:
         sf = scenefile.load(args.scene)
     except scenefile.SceneFileError as err:
-        return refuse(f"{err} (nothing was run)")
+        return _refuse(f"{err} (nothing was run)", "run")
     problem = _check_out(args.out, args.overwrite, RUN_OUTPUTS)
     if problem:
-        return refuse(problem)
+        return _refuse(problem, "run")
     with jax.enable_x64(not args.float32):
         results = scenefile.run(sf, progress=args.progress)
         doc = {
@@ -243,7 +242,7 @@ def run_scene(args: argparse.Namespace) -> int:
         last = results[-1].run
         series = _stage_series(results)
 
-        def write(folder: Path, _):
+        def write(folder: Path):
             from ._io import atomic_write, save, save_series
 
             text = json.dumps(_json_safe(doc), indent=2).encode()
@@ -252,10 +251,10 @@ def run_scene(args: argparse.Namespace) -> int:
             save(folder / "state.npz", last.scene, last.final, overwrite=False)
 
         try:
-            _write_outputs(args.out, {}, args.overwrite, write, RUN_OUTPUTS)
+            _write_outputs(args.out, write, args.overwrite, RUN_OUTPUTS)
         except OSError as err:
-            return print(f"jaxballast run: could not write to {args.out}: {err} (nothing was "
-                         "written)", file=sys.stderr) or 1  # fmt: skip
+            why = f"could not write to {args.out}: {err} (nothing was written)"
+            return _refuse(why, "run", code=1)
     print(f"wrote {', '.join(str(args.out / n) for n in RUN_OUTPUTS)}")
     return 0
 
@@ -265,8 +264,10 @@ def _stage_series(results) -> dict[str, np.ndarray]:
     with a ``stage`` column (1, 2, ...); only ``t`` and ``stage`` when nothing was saved."""
     parts = []
     for k, r in enumerate(results, start=1):
-        part = _series(r.run, r.initial) if r.run.solution.series else {"t": np.array([
-            float(r.initial.t), float(r.run.final.t)])}  # fmt: skip
+        if r.run.solution.series:
+            part = _series(r.run, r.initial)
+        else:
+            part = {"t": np.array([float(r.initial.t), float(r.run.final.t)])}
         part["stage"] = np.full(len(part["t"]), float(k))
         parts.append(part)
     keys = [k for k in parts[0] if all(k in p for p in parts)]
@@ -544,11 +545,12 @@ def _write_png(path: Path, fig, overwrite: bool):
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=150), overwrite)
 
 
-def _write_outputs(out: Path, result: dict, overwrite: bool, write=None, names=OUTPUTS):
-    """Write the four outputs to the folder `out` as a whole or not at all: they are written
-    into a fresh temporary folder next to `out` and moved into place (:func:`_commit`) only
-    once all four are complete. On any failure, Ctrl-C included, the temporary folder and
-    any folders made for `out` are removed and what `out` held is left as it was."""
+def _write_outputs(out: Path, write, overwrite: bool, names=OUTPUTS):
+    """Write the outputs `names` to the folder `out` as a whole or not at all:
+    ``write(folder)`` writes them into a fresh temporary folder next to `out`, and they are
+    moved into place (:func:`_commit`) only once all are complete. On any failure, Ctrl-C
+    included, the temporary folder and any folders made for `out` are removed and what `out`
+    held is left as it was."""
     from ._io import umask
 
     target = _real(out)
@@ -557,7 +559,7 @@ def _write_outputs(out: Path, result: dict, overwrite: bool, write=None, names=O
     done = False
     try:
         os.chmod(tmp, 0o777 & ~umask())  # mkdtemp makes 0700; give a normal folder's mode
-        (_write_all if write is None else write)(tmp, result)
+        write(tmp)
         _commit(tmp, target, overwrite, names)
         done = True
     finally:

@@ -59,7 +59,7 @@ else:  # pragma: no cover
 
 from ._config import Params
 from ._grading import Grading
-from ._timestep import DEFAULT_ACCURACY
+from ._timestep import DEFAULT_ACCURACY, check_accuracy
 from .scenes import FillSpec, Vibration, compact, fill, fill_scene
 
 __all__ = ["SceneFile", "FillStage", "CompactStage", "load", "parse", "run", "StageResult"]
@@ -214,13 +214,12 @@ def _check_common(common: dict, where: str):
     if "settle_speed" in common:
         _positive(common["settle_speed"], "settle_speed", "m/s", where)
     acc = common.get("accuracy", DEFAULT_ACCURACY)
-    good = acc == "stable" or (
-        isinstance(acc, (int, float)) and not isinstance(acc, bool) and 0 < acc < 1
-    )
-    if not good:
+    try:
+        check_accuracy(acc)
+    except ValueError:
         raise SceneFileError(
             f"{where}: accuracy must be a number in (0, 1) or 'stable'; got {acc!r}"
-        )
+        ) from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,7 +231,7 @@ class StageResult:
     kind: str
     run: Any
     metrics: dict
-    initial: Any = None  # the state the stage started from
+    initial: Any
 
 
 def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:

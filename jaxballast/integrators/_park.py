@@ -474,10 +474,10 @@ class Park(GrainSolver):
         if self.refresh == "step" and self.jacobian != "none":
             # built inside the loop at the first iteration (the predictor): one copy of the
             # matrix code in the program; until then a placeholder of its shape
-            kind = jax.eval_shape(
+            shapes = jax.eval_shape(
                 lambda q: iteration_matrix(self.jacobian, scene, fc, t1, q, hist), q0
             )
-            mat = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), kind)
+            mat = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
             stale = jnp.ones((), bool)
         start = _Newton(q0, t, jnp.zeros((), jnp.int32), f, cf0, mat, stale)
         body = lambda c: self._iteration(scene, fc, t1, hist, c)
