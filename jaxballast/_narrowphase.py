@@ -32,6 +32,15 @@ takes a vertex as inside when every edge depth is ``>= 0`` (no zone cap).
   through itself. It needs no bisector bounds, so a vertex next to a reflex corner of B
   (in no zone) is held too. Where no ray leaves through a band edge, the nearest zone.
   ``Delta >= 0`` always: a ray leaving B through edge k starts on its inner side.
+  **Past a sharp corner**: a vertex *outside* B counts too when it is behind a facing edge
+  of B (within its band, projecting onto it, ``Delta > 0``) and its own facing edge runs
+  into B within its length: at a face-to-face overlap that reaches past a corner of B
+  sharper than 90 degrees the overlap's end is an edge crossing, with no vertex of either
+  body inside the other, and the vertex at the end of the face is the contact there. Such
+  a vertex lies at most ``delta cos(alpha)`` outside B (``alpha`` the corner's angle), by
+  which B's candidate box is grown (:func:`bounding_boxes`). A corner over a corner of B
+  behind a facing edge (up to rounding) counts in the pair's first direction only, so
+  coincident corners give one contact.
 - ``"nearest"``: the paper's rule, the shallowest of the zones holding the vertex (ties:
   the first edge), so a vertex on a bisector is never counted twice (``"convex"``: the
   smallest depth).
@@ -176,10 +185,20 @@ def vertex_hits(
     Returns a :class:`VertexHits` of shape ``(V,)``.
     """
 
-    def one(x, b_a, e_a, valid_a):
-        return _vertex_hit(x, b_a, e_a, valid_a, wb, config, gap, on_boundary)
+    def one(x, b_a, e_a, lengths_a, valid_a):
+        return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, wb, config, gap, on_boundary)
 
-    return jax.vmap(one)(wa.p, wa.b, wa.e, wa.vmask)
+    lengths = jnp.stack([wa.length, _incoming_lengths(wa.length, wa.vmask)], axis=-1)
+    return jax.vmap(one)(wa.p, wa.b, wa.e, lengths, wa.vmask)
+
+
+def _incoming_lengths(length: Float[Array, "... V"], vmask: Bool[Array, "... V"]):
+    """Length of the edge that ends at each vertex (edge k - 1, cyclic over the valid
+    vertices) ``(..., V)``; 0 at padding."""
+    v = jnp.arange(length.shape[-1])
+    count = jnp.sum(vmask, axis=-1, keepdims=True)
+    prev = jnp.where(v == 0, count - 1, v - 1)
+    return jnp.where(vmask, jnp.take_along_axis(length, jnp.maximum(prev, 0), axis=-1), 0.0)
 
 
 # Geometric tolerance as a fraction of each edge's length: a vertex this close to B's
@@ -204,29 +223,49 @@ def _rays(b_a, e_a):
 _FACING = 0.97
 
 
-def _exits(depth, t, wb: WorldShapes, band, rays, tol):
-    """Per edge of B ``(V,)``: the distance along A's boundary, walking from the vertex along
-    A's two edges (``rays (2, 2)``), at which it leaves B through that edge (``inf`` where it
-    does not, or where not ``band``). ``depth``, ``t`` ``(V,)`` are the vertex's edge depth
-    and along-edge coordinate.
-
-    A ray ``x + s u`` leaves B through edge k where ``n_k . u > 0`` at
-    ``s = Delta_k / (n_k . u)``, crossing it at ``t_k + s e_k . u``, which must lie on the
-    edge."""
+def _ray_crossings(depth, t, wb: WorldShapes, rays, tol):
+    """Where A's two edges, walked from the vertex as rays ``x + s u`` (``rays (2, 2)``),
+    cross the lines of B's edges: per ray and edge ``(2, V)``, the distance ``s``, the rate
+    ``n_k . u`` (> 0: the ray leaves B through edge k, < 0: it enters) and whether the
+    crossing ``t_k + s e_k . u`` lies on the edge. ``depth``, ``t`` ``(V,)`` are the vertex's
+    edge depths and along-edge coordinates; ``Delta_k = 0`` is reached at
+    ``s = Delta_k / (n_k . u)``."""
     n_dot = -(rays[:, None, 0] * wb.nu[None, :, 0] + rays[:, None, 1] * wb.nu[None, :, 1])
     e_dot = rays[:, None, 0] * wb.e[None, :, 0] + rays[:, None, 1] * wb.e[None, :, 1]
-    leaves = n_dot > 1e-12
-    s = depth[None, :] / jnp.where(leaves, n_dot, 1.0)
+    crosses = jnp.abs(n_dot) > 1e-12
+    s = depth[None, :] / jnp.where(crosses, n_dot, 1.0)
     t_cross = t[None, :] + s * e_dot
     on_edge = (t_cross >= -tol[None, :]) & (t_cross <= wb.length[None, :] + tol[None, :])
-    ok = band[None, :] & leaves & on_edge & (s >= -tol[None, :])
-    return jnp.min(jnp.where(ok, s, jnp.inf), axis=0)  # the nearer of the two rays
+    return s, n_dot, on_edge & crosses & (s >= -tol[None, :])
+
+
+def _exits(s, n_dot, on_edge, band):
+    """Per edge of B ``(V,)``: the distance along A's boundary, walking from the vertex along
+    A's two edges, at which it leaves B through that edge (``inf`` where it does not, or
+    where not ``band``); the nearer of the two rays. Arguments from
+    :func:`_ray_crossings`."""
+    ok = band[None, :] & (n_dot > 1e-12) & on_edge
+    return jnp.min(jnp.where(ok, s, jnp.inf), axis=0)
+
+
+def _enters(s, n_dot, on_edge, lengths):
+    """Per ray ``(2,)``: whether A's edge along it (of length ``lengths (2,)``) enters B,
+    crossing B's boundary inward within its length. Arguments from :func:`_ray_crossings`."""
+    ok = (n_dot < -1e-12) & on_edge & (s <= lengths[:, None])
+    return jnp.any(ok, axis=1)
+
+
+def _in_box(x, wb: WorldShapes, gap):
+    """Whether ``x (2,)`` lies in B's grown bounding box (:func:`bounding_boxes`)."""
+    lo, hi = _box(wb.p, wb.e, wb.depth, wb.vmask, gap)
+    return jnp.all((x >= lo) & (x <= hi))
 
 
 def _vertex_hit(
     x,
     b_a,
     e_a,
+    lengths_a,
     valid_a,
     wb: WorldShapes,
     config: PhysicsConfig,
@@ -234,7 +273,8 @@ def _vertex_hit(
     on_boundary=True,
 ) -> VertexHits:
     """One vertex ``x (2,)`` of A, with its outer bisector ``b_a (2,)``, its outgoing edge
-    direction ``e_a (2,)`` and validity, against the ``V`` edges of B (tables ``(V, ...)``);
+    direction ``e_a (2,)``, the lengths ``(2,)`` of its outgoing and incoming edges (m) and
+    validity, against the ``V`` edges of B (tables ``(V, ...)``);
     `on_boundary` (bool): whether a vertex on B's boundary counts as inside.
     Returns a :class:`VertexHits` of scalars (see the module notes for the rules)."""
     d = x[None, :] - wb.p  # (V, 2) from each edge start of B
@@ -271,26 +311,42 @@ def _vertex_hit(
     # (2, by depth); outside, the edge the vertex faces (0, by |Delta| + 2 x its distance
     # past the edge's ends, so at a corner the edge it faces wins), kept when within `gap`.
     none = jnp.full_like(depth, 3)
+    outside = ~inside & ~touching & valid_a
     if config.edge_choice == "exit":
         rays, normals = _rays(b_a, e_a)
-        first = _exits(depth, t, wb, band, rays, tol)
-        # n_A . n_k < -cos, with n_k = -nu_k: n_A . nu_k > cos
+        s, n_dot, on_edge = _ray_crossings(depth, t, wb, rays, tol)
+        first = _exits(s, n_dot, on_edge, band)
+        # n_A . n_k < -cos, with n_k = -nu_k: n_A . nu_k > cos; per ray (2, V)
         facing = normals[:, None, 0] * wb.nu[None, :, 0] + normals[:, None, 1] * wb.nu[None, :, 1]
-        along = band & (t >= -tol) & (t <= wb.length + tol) & jnp.any(facing > _FACING, axis=0)
+        facing = facing > _FACING
+        over = band & (t >= -tol) & (t <= wb.length + tol)
+        along = over & jnp.any(facing, axis=0)
         exits = jnp.isfinite(first)
         tier_in = jnp.where(along, 0, jnp.where(exits, 1, jnp.where(zone, 2, none)))
         value_in = jnp.where(~along & exits, first, depth)
+        # outside, yet behind a facing edge that its own facing edge runs into B beside: the
+        # end of a face-to-face overlap past a corner of B sharper than 90 degrees
+        entering = facing & _enters(s, n_dot, on_edge, lengths_a)[:, None]
+        past = over & (depth > tol) & jnp.any(entering, axis=0)
+        held = outside & jnp.any(past) & _in_box(x, wb, gap)
+        tier_in = jnp.where(held, jnp.where(past, 0, none), tier_in)
     else:
         tier_in, value_in = jnp.where(zone, 0, none), depth
+        held = jnp.zeros((), bool)
     faces = valid & (depth <= tol)
-    outside = ~inside & ~touching & valid_a
-    tier = jnp.where(inside, tier_in, jnp.where(outside & faces, 0, none))
-    value = jnp.where(inside, value_in, jnp.abs(depth) + 2.0 * jnp.abs(off))
+    acts = inside | held
+    tier = jnp.where(acts, tier_in, jnp.where(outside & faces, 0, none))
+    value = jnp.where(acts, value_in, jnp.abs(depth) + 2.0 * jnp.abs(off))
     best = jnp.min(tier)
     edge = jnp.argmin(jnp.where(tier == best, value, jnp.inf))
     found = best < 3
-    penetrating = inside & found
-    approaching = outside & found & (dist2[edge] <= gap**2)
+    if config.edge_choice == "exit":
+        # a corner of A over a corner of B (up to rounding) behind a facing edge: counted in
+        # the pair's first direction only, so coincident corners give one contact, not two
+        end = jnp.minimum(jnp.abs(t[edge]), jnp.abs(t[edge] - wb.length[edge])) <= tol[edge]
+        found &= on_boundary | ~(acts & (best == 0) & over[edge] & end)
+    penetrating = acts & found
+    approaching = outside & ~held & found & (dist2[edge] <= gap**2)
     active = penetrating | approaching
     delta = jnp.where(active, depth[edge], 0.0)
     if config.narrow_phase == "convex":
@@ -339,16 +395,39 @@ def pair_hits(
 _BOX_MARGIN = 1e-3
 
 
+def _box(p, e, depth, vmask, gap):
+    """Grown axis-aligned box ``(lo, hi)`` of the valid vertices ``p (..., V, 2)``: by
+    ``_BOX_MARGIN`` of its larger side, by `gap` and by the reach of its acute corners
+    (:func:`_reach`)."""
+    valid = vmask[..., None]
+    lo = jnp.min(jnp.where(valid, p, jnp.inf), axis=-2)
+    hi = jnp.max(jnp.where(valid, p, -jnp.inf), axis=-2)
+    grow = _BOX_MARGIN * jnp.max(hi - lo, axis=-1, keepdims=True) + gap + _reach(e, depth, vmask)
+    return lo - grow, hi + grow
+
+
+def _reach(e, depth, vmask):
+    """How far ``(..., 1)`` (m) a vertex held behind a facing edge past a corner sharper than
+    90 degrees can lie outside the body: ``delta cos(alpha)`` at a corner of interior angle
+    ``alpha``, the largest over the corners (0 where none is acute). ``e (..., V, 2)``,
+    ``depth``, ``vmask`` ``(..., V)`` the edge tables."""
+    v = jnp.arange(e.shape[-2])
+    count = jnp.sum(vmask, axis=-1, keepdims=True)
+    prev = jnp.maximum(jnp.where(v == 0, count - 1, v - 1), 0)
+    e_prev = jnp.take_along_axis(e, prev[..., None], axis=-2)
+    depth_prev = jnp.take_along_axis(depth, prev, axis=-1)
+    cos = -jnp.sum(e_prev * e, axis=-1)  # cos of the interior angle at vertex k
+    reach = jnp.where(vmask & (cos > 0.0), cos * jnp.maximum(depth, depth_prev), 0.0)
+    return jnp.max(reach, axis=-1, keepdims=True)
+
+
 def bounding_boxes(
     world: WorldShapes, gap: float = 0.0
 ) -> tuple[Float[Array, "bodies 2"], Float[Array, "bodies 2"]]:
     """World axis-aligned box ``(lo, hi)`` (m) of every body's valid vertices, grown by
-    ``_BOX_MARGIN`` of its larger side and by `gap` (m)."""
-    valid = world.vmask[..., None]
-    lo = jnp.min(jnp.where(valid, world.p, jnp.inf), axis=1)
-    hi = jnp.max(jnp.where(valid, world.p, -jnp.inf), axis=1)
-    grow = _BOX_MARGIN * jnp.max(hi - lo, axis=1, keepdims=True) + gap
-    return lo - grow, hi + grow
+    ``_BOX_MARGIN`` of its larger side, by `gap` (m) and by the reach of its acute corners
+    (a vertex held past one lies outside the body)."""
+    return _box(world.p, world.e, world.depth, world.vmask, gap)
 
 
 def vertex_candidates(
@@ -384,13 +463,14 @@ def candidate_hits(
     Returns :class:`VertexHits` of shape ``(K,)``; rows with ``valid`` False are inactive."""
     table = _edge_table(world)
     first = jnp.ones_like(valid) if first is None else first
+    lengths = jnp.stack([world.length, _incoming_lengths(world.length, world.vmask)], axis=-1)
 
     def one(args):
         owner, other, vertex, valid, first = args
         x, b_a, e_a = world.p[owner, vertex], world.b[owner, vertex], world.e[owner, vertex]
         valid_a = world.vmask[owner, vertex] & valid
         rows = _from_table(table[other])  # one gather of (V, 15) rows
-        return _vertex_hit(x, b_a, e_a, valid_a, rows, config, gap, first)
+        return _vertex_hit(x, b_a, e_a, lengths[owner, vertex], valid_a, rows, config, gap, first)
 
     return _in_blocks(one, (owner, other, vertex, valid, first)).masked(valid)
 

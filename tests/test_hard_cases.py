@@ -638,3 +638,36 @@ def test_aligned_stacks_stay_at_rest_on_the_weight():
     reaction = np.asarray(jb.metrics.boundary_reactions(scene, sol.final))
     weight = float(np.sum(np.asarray(scene.shapes.mass[: scene.n_grains]))) * 9.81
     assert -reaction[0, 1] == pytest.approx(weight, rel=1e-3)  # the force on the floor
+
+
+def _triangle(x0, y0, w, h):
+    """A triangle with its base ``[x0, x0 + w]`` on ``y = y0`` and apex ``h`` above (CCW;
+    ``h < 0``: the apex below, an inverted triangle)."""
+    tri = np.array([[x0, y0], [x0 + w, y0], [x0 + w / 2, y0 + h]], float)
+    return tri if h > 0 else tri[::-1]
+
+
+def test_sharp_cornered_faces_stay_at_rest_face_to_face():
+    """Upright triangles (60 degree corners) on inverted ones of the same width, corners
+    coinciding or offset by less than the wedge the static overlap opens at a sharp corner
+    (0, +-30 nm): once they sink by any amount, neither body has a vertex inside the other
+    (the overlap's ends are edge crossings). Each grain rests on the two contacts at the ends
+    of the overlap at the analytic static depth ``g / (2 k_c^2)``, and the supports carry the
+    weight. (Before vertices behind a facing edge past a sharp corner were held, these fell
+    through their supports.)"""
+    w, h = 0.04, 0.04 * np.sqrt(3) / 2
+    offsets = (0.0, 3e-8, -3e-8)
+    polys = [_triangle(0.1 * i + dx, 0.0, w, h) for i, dx in enumerate(offsets)]
+    supports = [_triangle(0.1 * i, 0.0, w, -h) for i in range(len(offsets))]
+    scene, q0 = jb.make_scene(polys, supports, allow_overlap=True)
+    sol = jb.solve(scene, jb.initial_state(scene, q0), 0.15, 5e-5)
+    assert int(sol.status) == 0, jb.Status.of(sol.status).describe()
+    q, v = np.asarray(sol.final.q), np.asarray(sol.final.v)
+    assert np.max(np.abs(v[:, :2])) < 1e-4 and np.max(np.abs(v[:, 2])) < 1e-3, v
+    np.testing.assert_allclose(q[:, 0], np.asarray(q0)[:, 0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(q[:, 2], np.asarray(q0)[:, 2], rtol=0, atol=1e-5)
+    sink = 9.81 / (2.0 * float(scene.params.k_c) ** 2)
+    np.testing.assert_allclose(np.asarray(q0)[:, 1] - q[:, 1], sink, rtol=0.02)
+    reaction = np.asarray(jb.metrics.boundary_reactions(scene, sol.final))
+    weight = np.asarray(scene.shapes.mass[: scene.n_grains]) * 9.81
+    np.testing.assert_allclose(-reaction[:, 1], weight, rtol=1e-3)

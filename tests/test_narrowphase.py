@@ -279,22 +279,46 @@ def _check_exits(h, x, b_poly, zone_depth, fails, tally):
             if exit_seg[0, k] > 1e-9:
                 fails.append(("edge does not hold the first exit", i, k, k_exit))
     tally["shallow"] += int(shallow.sum())
-    tally["outside active"] += int((~inside & act & (depth > TOL)).sum())
+    for i in np.flatnonzero(~inside & act & (depth > TOL)):
+        k = int(edge[i])
+        p, _, _, nu = _inward(b_poly, k)
+        if _faces_into(a_poly, i, b_poly, k, x[i]):  # held past a corner of B
+            tally["held outside"] += 1
+            if abs(depth[i] - float(np.dot(nu, x[i] - p))) > TOL:
+                fails.append(("held: depth is not the distance to the edge's line", i))
+        else:
+            tally["outside active"] += 1
+
+
+def _faces_into(a_poly, i, b_poly, k, x, cos=0.97):
+    """Whether an edge of A at its vertex ``i`` faces edge ``k`` of B (:func:`_faces`) and
+    runs into B's interior (shapely: a part of positive length inside B)."""
+    n, shp = len(a_poly), to_shapely(b_poly)
+    p, e, length, nu = _inward(b_poly, k)
+    t = float(np.dot(x - p, e))
+    for j, nb in ((i, a_poly[(i + 1) % n]), ((i - 1) % n, a_poly[i - 1])):
+        _, _, _, nu_a = _inward(a_poly, j)
+        faces = float(np.dot(nu_a, nu)) < -cos and -1e-9 <= t <= length + 1e-9
+        if faces and shapely.LineString([x, nb]).intersection(shp).length > 1e-12:
+            return True
+    return False
 
 
 @functools.cache
-def _mirrored_batch():
+def _mirrored_batch(sharp=False):
     """Random convex A and its mirror image B across one of A's edges whose end corners are
-    not acute (the two share that face, corner on corner), B pushed into A by ``d`` (2-40 %
-    of the smallest zone depth) along the face's normal and shifted along it by ``s`` (0,
-    1e-12 m, or up to 0.9 d, of either sign), the pair turned by a random angle about a
-    random point. Returns the batch and per pair ``(d, A's outward unit face normal)``."""
+    not acute (`sharp`: at least one of them acute; the two share that face, corner on
+    corner), B pushed into A by ``d`` (2-40 % of the smallest zone depth) along the face's
+    normal and shifted along it by ``s`` (0, 1e-12 m, or up to 0.9 d, of either sign), the
+    pair turned by a random angle about a random point. Returns the batch and per pair
+    ``(d, A's outward unit face normal)``."""
     rng = np.random.default_rng(23)
     polys, info = [], []
     while len(info) < N_PAIRS:
         a = random_convex_polygon(rng)
         angles = np.degrees(interior_angles(a))
-        faces = [k for k in range(len(a)) if min(angles[k], angles[(k + 1) % len(a)]) >= 90.0]
+        ends = [min(angles[k], angles[(k + 1) % len(a)]) for k in range(len(a))]
+        faces = [k for k in range(len(a)) if (ends[k] < 90.0) == sharp]
         if not faces:
             continue
         k = int(rng.choice(faces))
@@ -330,21 +354,32 @@ def _net_push(batch, hits, info):
     return np.array(out)
 
 
-def test_faces_meeting_face_to_face_are_pushed_apart_along_their_normal():
+@pytest.mark.parametrize("sharp", [False, True], ids=["square_or_obtuse", "acute"])
+def test_faces_meeting_face_to_face_are_pushed_apart_along_their_normal(sharp):
     """Random convex pairs overlapping face to face (the mirrored batch: equal faces whose
-    corners, of 90 degrees or more, coincide or are offset by less than the overlap, in any
-    orientation). With the default rule every pair is pushed apart along the face normal by
-    two contacts or more at depth d (a face of the vertex lies against the other face, so
-    that face is chosen), with a sideways part below 0.35 of the push, none when the corners
-    coincide. (With corners sharper than 90 degrees a face-to-face overlap can have
-    no vertex inside the other body at all, and then neither rule gives a force: that needs
-    an edge-edge contact, not built yet.)"""
-    batch, info = _mirrored_batch()
+    corners coincide or are offset by less than the overlap, in any orientation; corners of
+    90 degrees or more, or at least one acute). With the default rule every pair is pushed
+    apart along the face normal by two contacts or more at depth d, one at each end of the
+    overlap (a face of the vertex lies against the other face, so that face is chosen),
+    with a sideways part below 0.35 of the push, none when the corners coincide. With acute
+    corners the end of the overlap can have no vertex of either body inside the other (its
+    corners are edge crossings): the vertex behind the facing edge, just outside the other
+    body, acts there. The batch has such vertex-free pairs."""
+    batch, info = _mirrored_batch(sharp)
     push = _net_push(batch, batch.hits(EXIT), info)
     assert np.all(push[:, 0] >= 1.9), np.sort(push[:, 0])[:5]  # two contacts at depth d
     coincident = np.arange(len(info)) % 3 < 2
     np.testing.assert_allclose(push[coincident, 1], 0.0, atol=1e-6)
     assert np.all(push[:, 1] <= 0.35 * push[:, 0]), np.max(push[:, 1] / push[:, 0])
+    if sharp:
+        polys = [to_shapely(p) for p in batch.world_polygons()]
+        vertex_free = sum(
+            not any(polys[2 * i + 1 - j].contains(shapely.Point(x)) for j in (0, 1)
+                    for x in np.asarray(polys[2 * i + j].exterior.coords))
+            for i in range(len(info))
+        )  # fmt: skip
+        assert vertex_free >= 10, vertex_free
+        return
     # the paper's rule leaves some pairs nearly without a push (the corner contacts found
     # behind the side edges at a small depth)
     weak = _net_push(batch, batch.hits(ZONE), info)[:, 0] < 0.5
@@ -361,7 +396,7 @@ def test_exit_rule_on_random_shallow_pairs_matches_shapely(turn):
     q = np.asarray(batch.q)
     rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
     q = jnp.asarray(np.concatenate([q[:, :2] @ rot.T, q[:, 2:] + turn], axis=1))
-    counts = ("shallow", "exits", "facing", "outside active")
+    counts = ("shallow", "exits", "facing", "held outside", "outside active")
     fails, tally = _compare_with_oracle(batch, batch.hits(EXIT, q), q, _check_exits, counts)
     assert not fails, fails[:5]
     checked = tally["exits"] + tally["facing"]
