@@ -86,7 +86,8 @@ class WorldShapes(eqx.Module):
     """Vertex tables rotated into the world frame for the current poses (one per body).
 
     Shapes: ``p``, ``e``, ``nu``, ``b``, ``b_next`` ``(bodies, V, 2)``; the scalar tables are
-    those of :class:`Shapes`.
+    those of :class:`Shapes`; ``reach`` ``(bodies, 1)`` (m) how far outside the body a vertex
+    held past one of its acute corners can lie (:func:`_reach`; the same in every pose).
     """
 
     p: Float[Array, "bodies V 2"]
@@ -99,6 +100,7 @@ class WorldShapes(eqx.Module):
     convex: Bool[Array, "bodies V"]
     convex_next: Bool[Array, "bodies V"]
     vmask: Bool[Array, "bodies V"]
+    reach: Float[Array, "bodies 1"]
 
 
 def to_world(shapes: Shapes, q: Float[Array, "bodies 3"]) -> WorldShapes:
@@ -117,6 +119,7 @@ def to_world(shapes: Shapes, q: Float[Array, "bodies 3"]) -> WorldShapes:
         convex=shapes.convex,
         convex_next=shapes.convex_next,
         vmask=shapes.vmask,
+        reach=_reach(shapes.e, shapes.depth, shapes.vmask),
     )
 
 
@@ -257,7 +260,7 @@ def _enters(s, n_dot, on_edge, lengths):
 
 def _in_box(x, wb: WorldShapes, gap):
     """Whether ``x (2,)`` lies in B's grown bounding box (:func:`bounding_boxes`)."""
-    lo, hi = _box(wb.p, wb.e, wb.depth, wb.vmask, gap)
+    lo, hi = _box(wb.p, wb.vmask, wb.reach, gap)
     return jnp.all((x >= lo) & (x <= hi))
 
 
@@ -395,14 +398,14 @@ def pair_hits(
 _BOX_MARGIN = 1e-3
 
 
-def _box(p, e, depth, vmask, gap):
+def _box(p, vmask, reach, gap):
     """Grown axis-aligned box ``(lo, hi)`` of the valid vertices ``p (..., V, 2)``: by
     ``_BOX_MARGIN`` of its larger side, by `gap` and by the reach of its acute corners
     (:func:`_reach`)."""
     valid = vmask[..., None]
     lo = jnp.min(jnp.where(valid, p, jnp.inf), axis=-2)
     hi = jnp.max(jnp.where(valid, p, -jnp.inf), axis=-2)
-    grow = _BOX_MARGIN * jnp.max(hi - lo, axis=-1, keepdims=True) + gap + _reach(e, depth, vmask)
+    grow = _BOX_MARGIN * jnp.max(hi - lo, axis=-1, keepdims=True) + gap + reach
     return lo - grow, hi + grow
 
 
@@ -427,7 +430,7 @@ def bounding_boxes(
     """World axis-aligned box ``(lo, hi)`` (m) of every body's valid vertices, grown by
     ``_BOX_MARGIN`` of its larger side, by `gap` (m) and by the reach of its acute corners
     (a vertex held past one lies outside the body)."""
-    return _box(world.p, world.e, world.depth, world.vmask, gap)
+    return _box(world.p, world.vmask, world.reach, gap)
 
 
 def vertex_candidates(
@@ -469,13 +472,13 @@ def candidate_hits(
         owner, other, vertex, valid, first = args
         x, b_a, e_a = world.p[owner, vertex], world.b[owner, vertex], world.e[owner, vertex]
         valid_a = world.vmask[owner, vertex] & valid
-        rows = _from_table(table[other])  # one gather of (V, 15) rows
+        rows = _from_table(table[other])  # one gather of (V, 16) rows
         return _vertex_hit(x, b_a, e_a, lengths[owner, vertex], valid_a, rows, config, gap, first)
 
     return _in_blocks(one, (owner, other, vertex, valid, first)).masked(valid)
 
 
-def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 15"]:
+def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 16"]:
     """The edge tables of every body side by side (the booleans as 0/1), so a candidate
     gathers its other body with one row gather instead of ten."""
     flag = lambda a: a.astype(world.p.dtype)[..., None]
@@ -483,15 +486,16 @@ def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 15"]:
     parts = (world.p, world.e, world.nu, world.b, world.b_next)
     extra = (scalar(world.length), scalar(world.depth))
     flags = (flag(world.convex), flag(world.convex_next), flag(world.vmask))
-    return jnp.concatenate(parts + extra + flags, axis=-1)
+    reach = jnp.broadcast_to(world.reach[:, None, :], world.length.shape + (1,))
+    return jnp.concatenate(parts + extra + flags + (reach,), axis=-1)
 
 
-def _from_table(rows: Float[Array, "V 15"]) -> WorldShapes:
+def _from_table(rows: Float[Array, "V 16"]) -> WorldShapes:
     """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows."""
     return WorldShapes(
         p=rows[:, 0:2], e=rows[:, 2:4], nu=rows[:, 4:6], b=rows[:, 6:8], b_next=rows[:, 8:10],
         length=rows[:, 10], depth=rows[:, 11], convex=rows[:, 12] > 0.5,
-        convex_next=rows[:, 13] > 0.5, vmask=rows[:, 14] > 0.5,
+        convex_next=rows[:, 13] > 0.5, vmask=rows[:, 14] > 0.5, reach=rows[0, 15:16],
     )  # fmt: skip
 
 
