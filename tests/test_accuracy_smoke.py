@@ -14,6 +14,8 @@ import pytest
 
 import jaxballast as jb
 
+pytestmark = pytest.mark.slow  # the study's own run; ~60-90 s of compilation
+
 RUN = Path(__file__).resolve().parents[1] / "experiments" / "accuracy_vs_time" / "run.py"
 FIG6 = {"explicit": [4, 8], "park_block": [2, 4]}  # Kvaerno5: the slow test below
 NEWTON = int(jb.Status.NEWTON)  # a step whose Newton iteration did not converge (accepted)

@@ -6,10 +6,12 @@ import subprocess
 import sys
 
 import jax
+import pytest
 
 SCRIPT = r"""
 import hashlib, json, sys
 import jax
+import pytest
 import numpy as np
 import jaxballast as jb
 from jaxballast.scenes import FillSpec, fill_scene
@@ -36,6 +38,7 @@ def _digests() -> dict:
     return namespace["digests"]()
 
 
+@pytest.mark.slow  # compiles the run again in a fresh process
 def test_seeded_run_hash_is_the_same_in_this_process_and_a_fresh_one():
     first, second = _digests(), _digests()
     assert first == second

@@ -115,6 +115,7 @@ def test_a_block_does_not_sink_into_a_random_bed(twenty):
     assert block.bounds[1] > float(jb.metrics.mean_grain_size(bed))
 
 
+@pytest.mark.slow  # the block on a random bed is the CI case
 def test_a_block_rests_flat_on_a_layer_of_grains():
     """Six hexagons side by side on the floor, each turned by up to 0.02 rad (their top faces
     nearly aligned with each other and with the block), settled; a block half the box wide

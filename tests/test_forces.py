@@ -324,6 +324,7 @@ def pile_runs():
     return none, sticky
 
 
+@pytest.mark.slow  # test_effects checks friction with a zero coefficient against friction off
 def test_zero_friction_stick_slip_is_frictionless(pile_runs):
     """f = 0 reproduces the frictionless trajectory to round-off (1e-13 m, 1e-11 m/s); f = 0.6
     differs by far more, so the comparison has teeth."""

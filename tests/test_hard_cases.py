@@ -403,6 +403,7 @@ def _static_sink(scene):
     return np.cumsum(load / (2.0 * m_star * float(scene.params.k_c) ** 2))
 
 
+@pytest.mark.slow  # the base reaction of a stack is checked by the aligned-stack test
 def test_tall_column_base_carries_the_weight():
     """30 near-squares in a narrow box with stick-slip friction, placed at the static
     overlaps of a column without rotation (:func:`_static_sink`; 0.4 mm in all). Released

@@ -107,6 +107,7 @@ def _oscillator(t, k_c, beta, d0, g=9.81):
     return d_eq + a * np.exp(-zeta * w * t) * (np.cos(wd * t) + zeta * w / wd * np.sin(wd * t))
 
 
+@pytest.mark.slow  # convergence orders of three schemes (Park: fixed-point and driver tests)
 def test_order_two_park_bdf2_one_explicit():
     """Three squares pressed into the floor oscillate (k_c = 200 rad/s, beta = 0.1, default
     physics: friction and clipping never act). Log-log slope of the largest error over
@@ -265,6 +266,7 @@ def test_taylor_history_of_a_falling_grain():
     assert float(st.h) == h and int(st.total_iters) == 0
 
 
+@pytest.mark.slow  # the alias and save grid are test_driver's; this is the longer run of both
 def test_runs_through_solve_and_park_solve():
     """``jb.solve`` (from a plain state or a Park state) and :func:`park_solve` take the same
     steps as the runner, and hand back the Park state (history included), whose plain
@@ -299,6 +301,7 @@ def test_options_are_checked():
     assert NEWTON not in (Status.OVERFLOW, Status.NONFINITE) and NEWTON & 3 == 0
 
 
+@pytest.mark.slow  # a property of the BDF2 variant, not of the default
 def test_bdf2_damps_an_undamped_oscillation_more():
     """beta = 0: the squares' bounce on the floor (omega = sqrt(2) k_c, h omega = 0.28) keeps
     its amplitude exactly; after 10 periods both methods have damped it numerically, BDF2

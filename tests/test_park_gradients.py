@@ -21,8 +21,9 @@ FD test checks the total iteration count and the final contact list at ``theta +
 Units: m, kg per m, s.
 
 Cost: the reverse programs dominate (the unrolled scan computes all 40 iterations of every
-step, each with the block build); the comparison with one checkpoint per step compiles a
-third program and is marked slow. Measured at load average ~9 on the 2 shared cores: 240 s
+step, each with the block build): the reverse-mode tests (the dot test, and the comparison
+with one checkpoint per step, a third program) are marked slow; forward mode against finite
+differences runs in CI. Measured at load average ~9 on the 2 shared cores: 240 s
 without the slow test, 376 s with it (the idle machine was not available).
 """
 
@@ -108,18 +109,27 @@ REVERSE = Park(unroll=True, **TIGHT)
 
 
 @jax.jit
-def _jvp(theta, tangents):
-    """Outputs, their tangents ``(T, 10)`` for tangents ``(T, 5)`` (vmapped jvp), aux."""
+def _jvp(thetas, tangents):
+    """Outputs ``(T, 10)``, their tangents ``(T, 10)`` and aux of parameters ``(T, 5)`` with
+    tangents ``(T, 5)`` (a vmapped jvp). One program serves the forward-mode derivatives and
+    the finite-difference primals (with zero tangents): a second, primal-only program would
+    cost as much to compile as the runs take."""
     f = lambda th: _run(th, FORWARD, diffrax.ForwardMode())
-    one = lambda t: jax.jvp(f, (theta,), (t,), has_aux=True)
-    out, d_out, aux = jax.vmap(one)(tangents)
-    return out[0], d_out, jax.tree_util.tree_map(lambda a: a[0], aux)
+    one = lambda th, t: jax.jvp(f, (th,), (t,), has_aux=True)
+    return jax.vmap(one)(thetas, tangents)
 
 
-@jax.jit
-def _primal_batch(thetas):
-    """Outputs and aux of a batch of parameters ``(B, 5)`` (forward solver)."""
-    return jax.vmap(lambda th: _run(th, FORWARD, None))(thetas)
+def _fd_thetas():
+    """The finite-difference parameters: ``THETA +- e_i s THETA_i`` for each parameter and
+    relative step ``s`` in 1e-2 ... 1e-8; returns ``(plus, minus, steps)``."""
+    rel_steps = 10.0 ** -np.arange(2, 9)
+    plus, minus = [], []
+    for i in range(5):
+        for s in rel_steps:
+            e = np.eye(5)[i] * s * THETA[i]
+            plus.append(THETA + e)
+            minus.append(THETA - e)
+    return np.array(plus), np.array(minus), rel_steps
 
 
 def _vjp(checkpoints):
@@ -143,38 +153,53 @@ W_DOT = RNG.normal(size=(3, N_OUT))
 @pytest.fixture(scope="module")
 def derivatives():
     """Forward mode: the Jacobian ``(10, 5)`` (one jvp per parameter) and ``J v`` for the
-    dot-test tangents; reverse mode (16 checkpoints): ``J^T w`` for the dot-test cotangents
-    and the gradient of the mean height; the primal outputs and aux of both."""
-    theta = jnp.asarray(THETA)
-    out, d_out, aux = _jvp(theta, jnp.concatenate([jnp.eye(5), jnp.asarray(V_DOT)]))
-    w = jnp.concatenate([jnp.asarray(W_DOT), jnp.eye(N_OUT)[-1:]])
-    out_r, g, aux_r = _VJP[CHECKPOINTS[0]](theta, w)
-    d_out, g = np.asarray(d_out), np.asarray(g)
+    dot-test tangents; the primal outputs and aux; the outputs and aux at the
+    finite-difference parameters (:func:`_fd_thetas`), all from one batched call."""
+    plus, minus, rel_steps = _fd_thetas()
+    tangents = np.concatenate([np.eye(5), V_DOT])
+    n_t, n_fd = len(tangents), len(plus)
+    thetas = np.concatenate([np.tile(THETA, (n_t, 1)), plus, minus])
+    tangents = np.concatenate([tangents, np.zeros((2 * n_fd, 5))])
+    out, d_out, aux = _jvp(jnp.asarray(thetas), jnp.asarray(tangents))
+    out, d_out = np.asarray(out), np.asarray(d_out)
+    aux = jax.tree_util.tree_map(np.asarray, aux)
+    head = jax.tree_util.tree_map(lambda a: a[0], aux)
+    fd = lambda a, b: jax.tree_util.tree_map(lambda x: x[n_t + a : n_t + b], aux)
     return dict(
-        fwd=d_out[:5].T, jv=d_out[5:], jtw=g[:-1], grad=g[-1], out=np.asarray(out),
-        out_r=np.asarray(out_r), aux=aux, aux_r=aux_r,
+        fwd=d_out[:5].T, jv=d_out[5:n_t], out=out[0], aux=head, rel_steps=rel_steps,
+        plus=(out[n_t : n_t + n_fd], fd(0, n_fd)), minus=(out[n_t + n_fd :], fd(n_fd, 2 * n_fd)),
     )  # fmt: skip
 
 
+@pytest.fixture(scope="module")
+def reverse(derivatives):
+    """Reverse mode (16 checkpoints): ``J^T w`` for the dot-test cotangents and the gradient
+    of the mean height; the primal outputs and aux; with the forward-mode entries."""
+    w = jnp.concatenate([jnp.asarray(W_DOT), jnp.eye(N_OUT)[-1:]])
+    out_r, g, aux_r = _VJP[CHECKPOINTS[0]](jnp.asarray(THETA), w)
+    g = np.asarray(g)
+    return dict(derivatives, jtw=g[:-1], grad=g[-1], out_r=np.asarray(out_r), aux_r=aux_r)
+
+
 def test_run_is_a_contact_run(derivatives):
-    """The scene does what the tests assume: contacts act, Newton converges every step, both
-    solvers take the same iterations and reach the same state."""
+    """The scene does what the tests assume: contacts act, Newton converges every step."""
     d = derivatives
-    out, out_r, aux, aux_r = d["out"], d["out_r"], d["aux"], d["aux_r"]
+    out, aux = d["out"], d["aux"]
     assert int(aux["status"]) == 0 and int(aux["failed"]) == 0
     assert int(jnp.sum(aux["edge"] >= 0)) >= 2  # contacts at the end
-    assert int(aux["iters"]) == int(aux_r["iters"])
     assert int(aux["iters"]) > 1.5 * N_STEPS  # the iteration works (not one increment a step)
-    # the two loops round differently; the bouncing amplifies it (measured 2e-12 m)
-    np.testing.assert_allclose(out_r, out, rtol=0, atol=1e-10)
     assert np.all(out[1:9:3] < np.asarray(Q0[:, 1]))  # the grains fell and landed
 
 
-def test_dot_test_forward_equals_reverse(derivatives):
-    """``<w, J v>`` (jvp, while-loop Newton) equals ``<J^T w, v>`` (vjp, unrolled Newton, 16
-        checkpoints) to 1e-10 relative for random ``v``, ``w``; so does the mean height's
-    gradient."""
-    d = derivatives
+@pytest.mark.slow  # the reverse-mode programs are the largest of the suite (~45 s to compile)
+def test_dot_test_forward_equals_reverse(reverse):
+    """Both solvers take the same iterations and reach the same state; ``<w, J v>`` (jvp,
+    while-loop Newton) equals ``<J^T w, v>`` (vjp, unrolled Newton, 16 checkpoints) to 1e-10
+    relative for random ``v``, ``w``; so does the mean height's gradient."""
+    d = reverse
+    assert int(d["aux"]["iters"]) == int(d["aux_r"]["iters"])
+    # the two loops round differently; the bouncing amplifies it (measured 2e-12 m)
+    np.testing.assert_allclose(d["out_r"], d["out"], rtol=0, atol=1e-10)
     for v, w, jv, jtw in zip(V_DOT, W_DOT, d["jv"], d["jtw"], strict=True):
         assert float(w @ jv) == pytest.approx(float(jtw @ v), rel=1e-10)
     g, fwd = d["grad"], d["fwd"][-1]  # the mean height's gradient both ways
@@ -182,13 +207,13 @@ def test_dot_test_forward_equals_reverse(derivatives):
 
 
 @pytest.mark.slow
-def test_checkpoints_do_not_change_the_gradient(derivatives):
+def test_checkpoints_do_not_change_the_gradient(reverse):
     """Reverse mode with 16 checkpoints (recomputing the steps between them) equals one
     checkpoint per step, to 1e-9 relative (the recomputation is another compiled program:
     round-off differs and grows through the run; measured 5e-11)."""
     w = jnp.eye(N_OUT)[-1:]  # the mean height
     _, g_all, _ = _VJP[CHECKPOINTS[1]](jnp.asarray(THETA), w)
-    g = derivatives["grad"]
+    g = reverse["grad"]
     np.testing.assert_allclose(np.asarray(g_all)[0], g, rtol=1e-9, atol=1e-12 * np.max(np.abs(g)))
 
 
@@ -210,15 +235,8 @@ def test_matches_central_finite_differences(derivatives):
     bouncing amplifies it. For ``nu`` the events are crossed down to s = 1e-5 (h = 1 mHz:
     the base phase at 30 ms moves by 2 pi h t = 2e-4 rad), so its plateau is s = 1e-6 ... 1e-7.
     """
-    fwd = derivatives["fwd"]
-    rel_steps = 10.0 ** -np.arange(2, 9)
-    plus, minus = [], []
-    for i in range(5):
-        for s in rel_steps:
-            e = np.eye(5)[i] * s * THETA[i]
-            plus.append(THETA + e)
-            minus.append(THETA - e)
-    (op, ap), (om, am) = _primal_batch(jnp.asarray(plus)), _primal_batch(jnp.asarray(minus))
+    fwd, rel_steps = derivatives["fwd"], derivatives["rel_steps"]
+    (op, ap), (om, am) = derivatives["plus"], derivatives["minus"]
     shape = (5, len(rel_steps))
     op, om = np.asarray(op).reshape(*shape, -1), np.asarray(om).reshape(*shape, -1)
     h = (rel_steps[None, :] * THETA[:, None])[..., None]

@@ -191,6 +191,7 @@ def test_restitution_clipped_law(clipped_bounce):
     assert side < 1e-12  # straight bounce: no sliding, no spin
 
 
+@pytest.mark.slow  # the unclipped law is an option; the default clipped law is checked
 def test_restitution_unclipped_law(tension_runs):
     """With tension kept, e = exp(-pi zeta / sqrt(1 - zeta^2)) for zeta < 1 (release when the
     vertex leaves the body, after half a damped period). A first-order error in zeta is

@@ -3,7 +3,9 @@ depth, argument checks, overflow handling and the max_steps failure.
 
 Every run uses one scene shape (three 4 cm squares in a 20 cm box, regularised friction) and
 one of two programs: ``Kvaerno5`` (the default) for the physics, ``Tsit5`` with ``MAX_STEPS``
-for the status paths, whose compile is several times cheaper. Units: m, kg per m, s.
+for the status paths, whose compile is several times cheaper. The Kvaerno5 runs are marked
+slow (about 40 s of compilation); in CI the Tsit5 max_steps path and test_driver's reference
+solve run. Units: m, kg per m, s.
 """
 
 import dataclasses
@@ -44,6 +46,7 @@ def _solve(scene, state, t_end, **kw):
     return jb.reference_solve(scene, state, t_end, n_saves=N_SAVES, **kw)
 
 
+@pytest.mark.slow  # Kvaerno5 compiles long (~40 s); test_driver runs a reference solve (Tsit5)
 def test_free_fall_is_the_parabola(resting):
     """Squares thrown upwards and sideways, spinning, 10 cm above the floor and apart, follow
     ``q0 + v0 t - g t^2/2 e_y`` for 0.1 s (the polynomial is integrated exactly; 1e-9 m)."""
@@ -61,6 +64,7 @@ def test_free_fall_is_the_parabola(resting):
     assert float(sol.final.t) == pytest.approx(0.1)
 
 
+@pytest.mark.slow  # Kvaerno5, as the free fall
 def test_resting_depth_is_weight_over_contact_stiffness(resting):
     """From touching the floor, each square settles on its two bottom vertices, each sunk
     ``m g / (2 c) = g / (2 k_c^2)`` (about 1.2 um) within 1e-8 relative, carrying ``m g / 2``;

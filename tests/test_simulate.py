@@ -232,7 +232,8 @@ def test_simulate_grows_overflowing_buffers_and_redoes_the_run_exactly():
     assert int(flags.contacts_needed) > TINY.contacts and int(grown.solution.status) == 0
     assert int(grown.solution.steps) == N1
 
-    ample, _ = scene_of(grains)  # CAP, far more than needed
+    # an uninterrupted run at the grown capacity (its program is the retry's)
+    ample = tiny.with_capacity(cap)
     ref = jb.simulate(ample, jb.initial_state(ample, q0), N1 * DT, DT)
     assert ref.retries == 0
     assert_close(grown.final.q, ref.final.q)
