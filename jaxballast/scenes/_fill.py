@@ -16,7 +16,7 @@ from .._simulate import initial_state, simulate
 from .._state import Run, Settle
 from .._timestep import DEFAULT_ACCURACY, step_for
 
-__all__ = ["FillSpec", "place_above", "fill_scene", "fill"]
+__all__ = ["FillSpec", "place_above", "place_in_region", "fill_scene", "fill"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,27 +56,83 @@ def place_above(polygons, x0: float, width: float, y0: float, gap: float, seed: 
     above height ``y0`` within ``[x0, x0 + width]`` (m). Grains sit side by side by their
     bounding boxes with a gap of ``gap`` times the largest grain size; each row is as high as
     its tallest grain. No two overlap. Returns world-coordinate polygons."""
-    rng = np.random.default_rng(seed + 7919)
-    turned = [_turn(p, rng.uniform(0, 2 * np.pi)) for p in polygons]
-    spans = [np.ptp(p, axis=0) for p in turned]
-    size = max(float(np.max(sp)) for sp in spans)
-    if width < size * (1 + 2 * gap):
-        raise ValueError(f"box width {width:g} m is smaller than the largest grain ({size:g} m)")
-    pad = gap * size
-    out, x, y, row_h = [], x0 + pad, y0 + pad, 0.0
-    for p, (w, h) in zip(turned, spans, strict=True):
-        if x + w + pad > x0 + width:
-            x, y, row_h = x0 + pad, y + row_h + pad, 0.0
-        low = p.min(axis=0)
-        out.append(p - low + np.array([x, y]))
-        x += w + pad
-        row_h = max(row_h, h)
-    return out
+    column = np.array([[x0, y0], [x0 + width, y0], [x0 + width, y0 + 1.0], [x0, y0 + 1.0]])
+    try:
+        return place_in_region(polygons, column, gap, seed)
+    except _TooNarrow as err:
+        raise ValueError(
+            f"box width {width:g} m is smaller than the largest grain ({err.size:g} m)"
+        ) from None
+
+
+class _TooNarrow(ValueError):
+    """A region narrower at its top than the largest grain (`size`, m) plus its gaps."""
+
+    def __init__(self, message: str, size: float):
+        super().__init__(message)
+        self.size = size
 
 
 def _turn(p, a):
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     return p @ rot.T
+
+
+def _extent(region: np.ndarray, y: float) -> tuple[float, float]:
+    """Horizontal extent ``(x_left, x_right)`` of a convex polygon at height ``y`` (clamped
+    to its top and bottom)."""
+    lo, hi = region[:, 1].min(), region[:, 1].max()
+    y = min(max(y, lo), hi)
+    xs = []
+    for a, b in zip(region, np.roll(region, -1, axis=0), strict=True):
+        if (a[1] - y) * (b[1] - y) <= 0 and a[1] != b[1]:
+            xs.append(a[0] + (y - a[1]) * (b[0] - a[0]) / (b[1] - a[1]))
+        elif a[1] == b[1] == y:
+            xs += [a[0], b[0]]
+    return min(xs), max(xs)
+
+
+def _is_convex(region: np.ndarray) -> bool:
+    d = np.roll(region, -1, axis=0) - region
+    cross = d[:, 0] * np.roll(d, -1, axis=0)[:, 1] - d[:, 1] * np.roll(d, -1, axis=0)[:, 0]
+    return bool(np.all(cross > 0))
+
+
+def place_in_region(polygons, region: np.ndarray, gap: float, seed: int):
+    """Translate body-frame polygons, each turned by a random angle, into rows inside a
+    convex CCW region ``(n, 2)`` (m), from its bottom up: grains sit side by side by their
+    bounding boxes with a gap of ``gap`` times the largest grain size, each row within the
+    region's extent over the row's height. Rows past the region's top keep the top's extent
+    (the surplus falls onto the fill). No two overlap. Returns world-coordinate polygons."""
+    region = np.asarray(region, float)
+    if region.ndim != 2 or region.shape[1] != 2 or len(region) < 3 or not _is_convex(region):
+        raise ValueError("region must be a convex counter-clockwise polygon (n >= 3, 2)")
+    rng = np.random.default_rng(seed + 7919)
+    turned = [_turn(p, rng.uniform(0, 2 * np.pi)) for p in polygons]
+    spans = [np.ptp(p, axis=0) for p in turned]
+    size = max(float(np.max(sp)) for sp in spans)
+    pad = gap * size
+    top = float(region[:, 1].max())
+    out, i, y = [], 0, float(region[:, 1].min()) + pad
+    while i < len(turned):
+        row_h = max(spans[j][1] for j in range(i, min(i + 64, len(turned))))
+        (l0, r0), (l1, r1) = _extent(region, y), _extent(region, min(y + row_h, top))
+        left, right = max(l0, l1) + pad, min(r0, r1) - pad
+        if right - left < size:
+            if y + row_h >= top:
+                width = right - left + 2 * pad
+                raise _TooNarrow(f"the region is {width:g} m wide at its top, less than the "
+                                 f"largest grain ({size:g} m) with its gaps", size)  # fmt: skip
+            y += row_h + pad
+            continue
+        x, tallest = left, 0.0
+        while i < len(turned) and x + spans[i][0] <= right:
+            out.append(turned[i] - turned[i].min(axis=0) + np.array([x, y]))
+            x += spans[i][0] + pad
+            tallest = max(tallest, spans[i][1])
+            i += 1
+        y = y + tallest + pad
+    return out
 
 
 def fill_scene(

@@ -1,0 +1,84 @@
+"""The ballast prism scene (jaxballast/scenes/_prism.py) and placement in a region
+(jaxballast/scenes/_fill.py). Units: m."""
+
+import numpy as np
+import pytest
+import shapely
+from helpers import to_shapely
+
+import jaxballast as jb
+from jaxballast.scenes import PrismSpec, fill, place_in_region, prism_polygon, prism_scene
+
+SMALL = PrismSpec(crest_width=0.2, height=0.12, slope=1.5, seed=1)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("crest_width", 0.0), ("height", -0.1), ("slope", float("nan")), ("n_grains", 0),
+     ("n_grains", 2.5), ("subgrade_margin", -1.0), ("density", 0.0), ("gap", 10.0)],
+)  # fmt: skip
+def test_bad_fields_name_themselves(field, value):
+    with pytest.raises(ValueError, match=f"PrismSpec.{field}"):
+        PrismSpec(**{field: value})
+
+
+def test_prism_polygon_is_the_trapezoid():
+    spec = PrismSpec(crest_width=0.6, height=0.3, slope=1.5)
+    poly = prism_polygon(spec)
+    assert spec.base_width == pytest.approx(0.6 + 2 * 1.5 * 0.3)
+    assert to_shapely(poly).area == pytest.approx(spec.area) and spec.area == pytest.approx(0.315)
+    # each shoulder runs `slope` horizontally per unit rise
+    run, rise = poly[1] - poly[2]
+    assert run / -rise == pytest.approx(1.5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_placed_grains_lie_in_the_region_and_do_not_overlap(seed):
+    """Random trapezoids: every grain lies inside the region or the column above its top
+    (within the top's extent; shapely), many inside it; no two overlap."""
+    rng = np.random.default_rng(seed)
+    polys = jb.generate_polygons(60, seed=seed)
+    b, c, h = rng.uniform(0.5, 0.8), rng.uniform(0.15, 0.3), rng.uniform(0.15, 0.3)
+    region = np.array([[-b, 0.0], [b, 0.0], [c, h], [-c, h]])
+    placed = place_in_region(polys, region, 0.05, seed)
+    assert len(placed) == len(polys)
+    shapes = [to_shapely(p) for p in placed]
+    column = shapely.box(-c, h, c, 10.0)
+    allowed = to_shapely(region).union(column).buffer(1e-12)
+    assert all(allowed.contains(s) for s in shapes)
+    inside = sum(bool(to_shapely(region).buffer(1e-12).contains(s)) for s in shapes)
+    assert inside >= 10, inside
+    tree = shapely.STRtree(shapes)
+    for i, s in enumerate(shapes):
+        for j in tree.query(s):
+            assert j == i or s.intersection(shapes[j]).area < 1e-14
+
+
+def test_a_region_narrower_than_a_grain_is_refused():
+    polys = jb.generate_polygons(5, seed=0)
+    tri = np.array([[-0.2, 0.0], [0.2, 0.0], [0.0, 0.02]])  # its top is a point
+    with pytest.raises(ValueError, match="wide at its top"):
+        place_in_region(polys, tri, 0.05, 0)
+    with pytest.raises(ValueError, match="convex counter-clockwise"):
+        place_in_region(polys, tri[::-1], 0.05, 0)
+
+
+def test_a_small_prism_fills_on_its_subgrade():
+    """Grains (the number from the prism's area) dropped into a 0.2 m crest, 0.12 m high
+    prism settle on the subgrade: no grain leaves the subgrade, the heap is lower than the
+    placed rows and no higher than the prism plus a grain, and most of the grains lie in the
+    prism's outline (the shoulders slump towards the grains' angle of repose)."""
+    scene, state, region = prism_scene(SMALL)
+    assert scene.n_boundaries == 3 and scene.n_grains >= 15
+    run = fill(scene, state, t_max=3.0, n_saves=5, accuracy="stable")
+    assert int(run.solution.status) == 0 and bool(run.solution.settled)
+    q = np.asarray(run.final.q)
+    x0, y0, x1, _ = jb.metrics.container(scene)  # the subgrade's top
+    assert y0 == 0.0 and x1 == -x0 > SMALL.base_width / 2
+    assert np.all((q[:, 0] > x0) & (q[:, 0] < x1)) and np.all(q[:, 1] > 0.0)
+    assert np.mean(q[:, 1]) < np.mean(np.asarray(state.q)[:, 1])
+    d_max = 2 * float(np.max(scene.shapes.radius[: scene.n_grains]))
+    assert np.max(q[:, 1]) < SMALL.height + d_max
+    outline = to_shapely(region).buffer(0.5 * d_max)
+    inside = np.mean([outline.contains(shapely.Point(x, y)) for x, y, _ in q])
+    assert inside > 0.8, inside
