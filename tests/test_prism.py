@@ -7,7 +7,14 @@ import shapely
 from helpers import to_shapely
 
 import jaxballast as jb
-from jaxballast.scenes import PrismSpec, fill, place_in_region, prism_polygon, prism_scene
+from jaxballast.scenes import (
+    PrismSpec,
+    fill,
+    place_in_region,
+    prism_core,
+    prism_polygon,
+    prism_scene,
+)
 
 SMALL = PrismSpec(crest_width=0.2, height=0.12, slope=1.5, seed=1)
 
@@ -73,12 +80,16 @@ def test_a_small_prism_fills_on_its_subgrade():
     run = fill(scene, state, t_max=3.0, n_saves=5, accuracy="stable")
     assert int(run.solution.status) == 0 and bool(run.solution.settled)
     q = np.asarray(run.final.q)
-    x0, y0, x1, _ = jb.metrics.container(scene)  # the subgrade's top
-    assert y0 == 0.0 and x1 == -x0 > SMALL.base_width / 2
-    assert np.all((q[:, 0] > x0) & (q[:, 0] < x1)) and np.all(q[:, 1] > 0.0)
+    kerb = np.asarray(scene.motion.pose0)[1:, 0]  # the kerbs end the subgrade
+    assert np.all((q[:, 0] > kerb[0]) & (q[:, 0] < kerb[1])) and np.all(q[:, 1] > 0.0)
     assert np.mean(q[:, 1]) < np.mean(np.asarray(state.q)[:, 1])
     d_max = 2 * float(np.max(scene.shapes.radius[: scene.n_grains]))
     assert np.max(q[:, 1]) < SMALL.height + d_max
     outline = to_shapely(region).buffer(0.5 * d_max)
     inside = np.mean([outline.contains(shapely.Point(x, y)) for x, y, _ in q])
     assert inside > 0.8, inside
+    # no container: the box's bed metrics refuse, the core gives a porosity
+    with pytest.raises(ValueError, match="container"):
+        jb.metrics.porosity(scene, run.final)
+    core = prism_core(SMALL, top=0.5 * SMALL.height)
+    assert 0.05 < float(jb.metrics.porosity(scene, run.final, region=core)) < 0.6

@@ -17,7 +17,7 @@ from .._scene import default_capacity, make_scene
 from .._simulate import initial_state
 from ._fill import place_in_region
 
-__all__ = ["PrismSpec", "prism_polygon", "prism_scene"]
+__all__ = ["PrismSpec", "prism_polygon", "prism_core", "prism_scene"]
 
 # Bed area one grain takes in a loose fill, in units of its squared mean size (the same
 # figure the box fill uses to size its walls).
@@ -85,6 +85,18 @@ def prism_polygon(spec: PrismSpec) -> np.ndarray:
     return np.array([[-b, 0.0], [b, 0.0], [c, h], [-c, h]])
 
 
+def prism_core(spec: PrismSpec, top: float | None = None) -> tuple[float, float, float, float]:
+    """The core of the prism, the rectangle under its crest ``(x0, y0, x1, y1)`` (m): the
+    region where porosity and settlement of a prism are measured (the shoulders slump). `top`
+    defaults to the prism's height; pass the bed's height there less a grain size to keep
+    the rough surface out."""
+    top = spec.height if top is None else top
+    if not (_real(top) and top > 0):
+        raise ValueError(f"prism_core: top must be a height > 0 (m); got {top!r}")
+    c = spec.crest_width / 2
+    return (-c, 0.0, c, float(top))
+
+
 def prism_scene(
     spec: PrismSpec = PrismSpec(),
     params: Params | None = None,
@@ -94,9 +106,9 @@ def prism_scene(
     """Build the prism scene: grains at rest in rows inside the prism (and above its crest
     where they do not fit), over a subgrade slab with a kerb at each end (boundaries 0, 1,
     2: fixed unless a motion moves them). Drop them with :func:`~jaxballast.scenes.fill`.
-    The scene's container is the subgrade's top, ``(-half, 0, half, top)`` with ``top`` a
-    grain above the placed rows: no grain may leave it sideways, and the metrics that need
-    a container use it.
+    The scene has no container: the bed metrics whose default region is the container's
+    (porosity, bed height) raise unless given a region, e.g. :func:`prism_core`, since a
+    box's bed region would count the empty space beside the shoulders.
 
     Returns ``(scene, state, region)`` with ``region`` the prism polygon (:func:`prism_polygon`)."""
     sample = generate_polygons(200, spec.grading, seed=spec.seed + 1)
@@ -117,9 +129,8 @@ def prism_scene(
         np.array([[half, -thick], [half + thick, -thick], [half + thick, d_max], [half, d_max]]),
     ]
     capacity = capacity or default_capacity(n, skin=0.1 * d_mean)
-    top = max(float(p[:, 1].max()) for p in placed) + d_max
     scene, q0 = make_scene(
         placed, [subgrade, *kerbs], density=spec.density, params=params, config=config,
-        capacity=capacity, container=(-half, 0.0, half, top),
+        capacity=capacity,
     )  # fmt: skip
     return scene, initial_state(scene, q0), region
