@@ -274,11 +274,14 @@ def _vertex_hit(
     config: PhysicsConfig,
     gap: float = 0.0,
     on_boundary=True,
+    in_box=None,
 ) -> VertexHits:
     """One vertex ``x (2,)`` of A, with its outer bisector ``b_a (2,)``, its outgoing edge
     direction ``e_a (2,)``, the lengths ``(2,)`` of its outgoing and incoming edges (m) and
     validity, against the ``V`` edges of B (tables ``(V, ...)``);
-    `on_boundary` (bool): whether a vertex on B's boundary counts as inside.
+    `on_boundary` (bool): whether a vertex on B's boundary counts as inside; `in_box` (bool):
+    whether the vertex is in B's grown box (:func:`bounding_boxes`; None: test it here; a
+    candidate of :func:`vertex_candidates` is, by its selection)
     Returns a :class:`VertexHits` of scalars (see the module notes for the rules)."""
     d = x[None, :] - wb.p  # (V, 2) from each edge start of B
     depth = _dot(wb.nu, d)
@@ -331,7 +334,8 @@ def _vertex_hit(
         # end of a face-to-face overlap past a corner of B sharper than 90 degrees
         entering = facing & _enters(s, n_dot, on_edge, lengths_a)[:, None]
         past = over & (depth > tol) & jnp.any(entering, axis=0)
-        held = outside & jnp.any(past) & _in_box(x, wb, gap)
+        in_box = _in_box(x, wb, gap) if in_box is None else in_box
+        held = outside & jnp.any(past) & in_box
         tier_in = jnp.where(held, jnp.where(past, 0, none), tier_in)
     else:
         tier_in, value_in = jnp.where(zone, 0, none), depth
@@ -342,12 +346,13 @@ def _vertex_hit(
     value = jnp.where(acts, value_in, jnp.abs(depth) + 2.0 * jnp.abs(off))
     best = jnp.min(tier)
     edge = jnp.argmin(jnp.where(tier == best, value, jnp.inf))
+    chosen = jnp.arange(depth.shape[0]) == edge
     found = best < 3
     if config.edge_choice == "exit":
         # a corner of A over a corner of B (up to rounding) behind a facing edge: counted in
         # the pair's first direction only, so coincident corners give one contact, not two
-        end = jnp.minimum(jnp.abs(t[edge]), jnp.abs(t[edge] - wb.length[edge])) <= tol[edge]
-        found &= on_boundary | ~(acts & (best == 0) & over[edge] & end)
+        corner = over & (jnp.minimum(jnp.abs(t), jnp.abs(t - wb.length)) <= tol)
+        found &= on_boundary | ~(acts & (best == 0) & jnp.any(corner & chosen))
     penetrating = acts & found
     approaching = outside & ~held & found & (dist2[edge] <= gap**2)
     active = penetrating | approaching
@@ -462,6 +467,8 @@ def candidate_hits(
 ) -> VertexHits:
     """Vertex ``vertex[k]`` of body ``owner[k]`` against the edges of body ``other[k]``, for a
     compact list of candidate slots: the same numbers :func:`pair_hits` gives those slots.
+    The valid rows must be candidates of :func:`vertex_candidates` (with the same `gap`):
+    each vertex is taken to lie in the other body's grown box.
 
     Returns :class:`VertexHits` of shape ``(K,)``; rows with ``valid`` False are inactive."""
     table = _edge_table(world)
@@ -473,7 +480,8 @@ def candidate_hits(
         x, b_a, e_a = world.p[owner, vertex], world.b[owner, vertex], world.e[owner, vertex]
         valid_a = world.vmask[owner, vertex] & valid
         rows = _from_table(table[other])  # one gather of (V, 16) rows
-        return _vertex_hit(x, b_a, e_a, lengths[owner, vertex], valid_a, rows, config, gap, first)
+        lengths_a = lengths[owner, vertex]
+        return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first, True)
 
     return _in_blocks(one, (owner, other, vertex, valid, first)).masked(valid)
 

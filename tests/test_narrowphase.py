@@ -30,7 +30,14 @@ from jaxballast._geometry import (
     validate_polygon,
     vertex_tables,
 )
-from jaxballast._narrowphase import _take, candidate_hits, pair_hits, to_world, vertex_hits
+from jaxballast._narrowphase import (
+    _take,
+    candidate_hits,
+    pair_hits,
+    to_world,
+    vertex_candidates,
+    vertex_hits,
+)
 
 pytestmark = pytest.mark.usefixtures("strict_promotion")  # conftest.py: float64 on, strict
 
@@ -827,8 +834,10 @@ def test_pair_hits_vmaps_over_a_batch_of_poses():
 
 def test_candidate_hits_in_blocks_equal_pair_hits_slot_by_slot():
     """The compact path on every slot of the 240 shallow pairs (240 x 2 x 16 = 7680 rows, in
-    blocks of ``_BLOCK`` with a remainder) gives the numbers :func:`pair_hits` gives, bit for
-    bit, with the approach gap on."""
+    blocks of ``_BLOCK`` with a remainder; the rows that are not candidates of
+    :func:`vertex_candidates` made invalid) gives the numbers :func:`pair_hits` gives, bit
+    for bit, with the approach gap on; every slot of :func:`pair_hits` that is not a
+    candidate is all zeros."""
     batch, gap = _shallow_batch(), 1e-4
     world = to_world(batch.shapes, batch.q)
     pairs, v = batch.idx.shape[0], V
@@ -837,13 +846,15 @@ def test_candidate_hits_in_blocks_equal_pair_hits_slot_by_slot():
     idx = np.asarray(batch.idx)
     owner, other = idx[p, d], idx[p, 1 - d]
     assert owner.size > _narrowphase._BLOCK and owner.size % _narrowphase._BLOCK
-    valid = np.asarray(batch.mask)[p]
+    cand = np.asarray(vertex_candidates(world, batch.idx, batch.mask, gap))[p, d, k]
+    valid = np.asarray(batch.mask)[p] & cand
     got = jax.jit(candidate_hits, static_argnames="config")(
         world, jnp.asarray(owner), jnp.asarray(other), jnp.asarray(k), jnp.asarray(valid),
         config=EXIT, gap=gap, first=jnp.asarray(d == 0),
     )  # fmt: skip
     want = jax.jit(pair_hits, static_argnames="config")(world, batch.idx, batch.mask, EXIT, gap)
     assert int(np.sum(want.active)) > pairs // 2  # the batch does touch
+    assert cand.sum() < 0.9 * cand.size  # the box filter does drop slots
     for field in ("active", "edge", "depth", "ratio", "deep"):
         a = np.asarray(getattr(got, field))
         b = np.asarray(getattr(want, field)).reshape(-1)
