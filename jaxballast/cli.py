@@ -139,13 +139,18 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the stages of a scene file (jaxballast.scenefile: a fill, then "
         "compactions); print each stage's headline metrics and write metrics.json (the scene "
         "and every stage's metrics), series.csv (every stage's series, with a stage column) "
-        "and state.npz (the final state) to --out.",
+        "state.npz (the final state), final.png (the bed coloured by contact force, with the "
+        "force chains) and series.png (the series against time, stages marked) to --out.",
     )  # fmt: skip
     run.add_argument("scene", type=Path, help="the TOML scene file")
     run.add_argument("--out", type=Path, default=Path("runs/scene"), help="result folder")
     run.add_argument("--overwrite", action="store_true", help="replace an existing result")
     run.add_argument("--float32", action="store_true", help="simulate in float32")
     run.add_argument("--progress", action="store_true", help="show a progress bar")
+    run.add_argument(
+        "--animate", action="store_true",
+        help="also write animation.gif: the grains at every saved time, coloured by speed",
+    )  # fmt: skip
     run.set_defaults(func=run_scene)
     return parser
 
@@ -213,7 +218,7 @@ def run_fill(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------
 # The run command
 
-RUN_OUTPUTS = ("metrics.json", "series.csv", "state.npz")
+RUN_OUTPUTS = ("metrics.json", "series.csv", "state.npz", "final.png", "series.png")
 
 
 def run_scene(args: argparse.Namespace) -> int:
@@ -225,7 +230,8 @@ def run_scene(args: argparse.Namespace) -> int:
         sf = scenefile.load(args.scene)
     except scenefile.SceneFileError as err:
         return _refuse(f"{err} (nothing was run)", "run")
-    problem = _check_out(args.out, args.overwrite, RUN_OUTPUTS)
+    names = RUN_OUTPUTS + (("animation.gif",) if args.animate else ())
+    problem = _check_out(args.out, args.overwrite, names)
     if problem:
         return _refuse(problem, "run")
     with jax.enable_x64(not args.float32):
@@ -249,14 +255,45 @@ def run_scene(args: argparse.Namespace) -> int:
             atomic_write(folder / "metrics.json", lambda f: f.write(text), False)
             save_series(folder / "series.csv", series)
             save(folder / "state.npz", last.scene, last.final, overwrite=False)
+            title = f"after stage {len(results)} ({results[-1].kind})"
+            bed = _bed_figure(last.scene, last.final, "force", title)
+            _write_png(folder / "final.png", bed.figure, False)
+            _write_png(folder / "series.png", _series_figure(series, series["stage"]), False)
+            if args.animate:
+                from . import viz
+
+                times, qs, speeds = _frames(results)
+                viz.animate(last.scene.shapes, qs, times, folder / "animation.gif", speeds,
+                            label="speed (m/s)")  # fmt: skip
 
         try:
-            _write_outputs(args.out, write, args.overwrite, RUN_OUTPUTS)
+            _write_outputs(args.out, write, args.overwrite, names)
         except OSError as err:
             why = f"could not write to {args.out}: {err} (nothing was written)"
             return _refuse(why, "run", code=1)
-    print(f"wrote {', '.join(str(args.out / n) for n in RUN_OUTPUTS)}")
+    print(f"wrote {', '.join(str(args.out / n) for n in names)}")
     return 0
+
+
+def _frames(results):
+    """The animation frames of a run's stages: times ``(T,)`` (s), all bodies' poses
+    ``(T, bodies, 3)`` and the grains' speeds ``(T, grains)`` (m/s), from each stage's
+    initial state and saved states (the times a settle stop left unreached are skipped)."""
+    from . import metrics
+    from ._state import State
+
+    times, qs, speeds = [], [], []
+    for r in results:
+        sol, scene = r.run.solution, r.run.scene
+        states = [(r.initial.t, r.initial.q, r.initial.v)]
+        states += [(t, q, v) for t, q, v in zip(sol.ts, sol.q, sol.v, strict=True)
+                   if np.isfinite(float(t))]  # fmt: skip
+        for t, q, v in states:
+            q_all, _ = metrics.bodies(scene, State(t, q, v, None))
+            times.append(float(t))
+            qs.append(np.asarray(q_all))
+            speeds.append(np.hypot(np.asarray(v)[:, 0], np.asarray(v)[:, 1]))
+    return np.array(times), np.stack(qs), np.stack(speeds)
 
 
 def _stage_series(results) -> dict[str, np.ndarray]:
@@ -440,10 +477,10 @@ def _series(run, initial) -> dict[str, np.ndarray]:
 
     scene, sol = run.scene, run.solution
     keep = np.isfinite(np.asarray(sol.ts))
+    columns = metrics.bed_columns(scene) if scene.container is not None else None
     first = metrics.snapshot_series(
-        scene, initial.t, initial.q, initial.v, metrics.observed(scene, initial),
-        metrics.bed_columns(scene),
-    )  # fmt: skip
+        scene, initial.t, initial.q, initial.v, metrics.observed(scene, initial), columns
+    )
     out = {"t": np.concatenate([[float(initial.t)], np.asarray(sol.ts)[keep]])}
     for key, values in sol.series.items():
         both = np.concatenate([np.asarray(first[key])[None], np.asarray(values)[keep]])
@@ -523,10 +560,15 @@ def _json_safe(x):
 
 
 def _fill_figure(result):
+    run = result["run"]
+    return _bed_figure(run.scene, run.final, result["color"], "fill")
+
+
+def _bed_figure(scene, final, color: str, title: str):
+    """The bed at `final`: grains coloured by speed or summed contact force (`color`), with
+    the force chains; titled `title` and the grain count and time."""
     from . import metrics, viz
 
-    run, color = result["run"], result["color"]
-    scene, final = run.scene, run.final
     q_all, v_all = metrics.bodies(scene, final)
     if color == "force":
         values = metrics.contact_force_per_grain(scene, final)
@@ -535,7 +577,7 @@ def _fill_figure(result):
         values, label = jnp.linalg.norm(v_all[:, :2], axis=-1), "speed (m/s)"
     ax = viz.plot_grains(scene.shapes, q_all, values, label=label)
     viz.plot_force_chains(metrics.force_chains(scene, final), ax=ax)
-    ax.set_title(f"fill: {scene.n_grains} grains at t = {float(final.t):.3g} s")
+    ax.set_title(f"{title}: {scene.n_grains} grains at t = {float(final.t):.3g} s")
     return ax
 
 
@@ -634,11 +676,11 @@ _PLOTTED = (  # series.png; every series is in state.npz
 )  # fmt: skip
 
 
-def _series_figure(series: dict):
+def _series_figure(series: dict, stages=None):
     from . import viz
 
     shown = {k: series[k] for k in _PLOTTED if k in series}
-    return viz.plot_series(series["t"], shown)
+    return viz.plot_series(series["t"], shown, stages=stages)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ __all__ = [
     "porosity", "local_porosity", "surface_height", "settlement", "kinetic_energy",
     "potential_energy", "elastic_energy", "cog_height", "speeds", "contacts",
     "coordination_number", "boundary_reactions", "force_chains", "contact_force_per_grain",
-    "observed", "summary", "snapshot_series",
+    "observed", "summary", "snapshot_series", "UNITS", "unit_of",
 ]  # fmt: skip
 
 
@@ -232,6 +232,26 @@ def force_chains(
     q_all = bodies(scene, state)[0]
     n = scene.n_grains if grains_only else None
     return m.force_chain_segments(q_all, cf.body_a, cf.body_b, cf.force, cf.mask, n)
+
+
+# SI units of the saved series (per metre of thickness where the model is plane).
+UNITS = {
+    "t": "s", "kinetic_energy": "J/m", "cog_height": "m", "mean_speed": "m/s",
+    "max_speed": "m/s", "bed_height": "m", "porosity": "-", "contacts": "-",
+    "max_force": "N/m", "mean_force": "N/m", "coordination": "-", "stage": "-",
+}  # fmt: skip
+
+
+def unit_of(name: str) -> str:
+    """The SI unit of a series `name` (:data:`UNITS`; a boundary reaction's ``*_fx``,
+    ``*_fy`` in N/m and ``*_mz`` in N m/m = N); an error for an unknown name."""
+    if name in UNITS:
+        return UNITS[name]
+    if name.endswith(("_fx", "_fy")):
+        return "N/m"
+    if name.endswith("_mz"):
+        return "N"
+    raise KeyError(f"no unit known for the series {name!r} (known: {', '.join(sorted(UNITS))})")
 
 
 def snapshot_series(scene, t, q, v, obs: Observed | None, n_columns: int | None):

@@ -12,6 +12,13 @@ bad value is an error naming its key and the allowed range.
     # width = 0.8              # inner box width (m); default from the grading
     # wall_height = 0.6        # m
 
+    # or, instead of [bed], a ballast prism on a subgrade (jaxballast.scenes.PrismSpec):
+    # [prism]
+    # crest_width = 0.6        # m
+    # height = 0.3             # m
+    # slope = 1.5              # run per unit rise of each shoulder
+    # (its bed height is the crest's, its porosity that of the core under the crest)
+
     [grading]                  # jaxballast.Grading (default: 25-60 mm railway ballast)
     sieves = [25.0, 31.5, 40.0, 50.0, 60.0]     # mm
     passing = [0.0, 0.15, 0.45, 0.8, 1.0]
@@ -32,7 +39,7 @@ bad value is an error naming its key and the allowed range.
     amplitude = [0.0, 0.0005]  # m (x, y)
     frequency = 35.0           # Hz
     phase = [0.0, 0.0]         # rad (x, y)
-    duration = 0.5             # s
+    duration = 0.5             # s (or cycles = 17.5: the duration in periods)
     ramp = 0.05                # s
     rest = 1.0                 # s
     accuracy = 0.1
@@ -60,12 +67,22 @@ else:  # pragma: no cover
 from ._config import Params
 from ._grading import Grading
 from ._timestep import DEFAULT_ACCURACY, check_accuracy
-from .scenes import FillSpec, Vibration, compact, fill, fill_scene
+from .scenes import (
+    FillSpec,
+    PrismSpec,
+    Vibration,
+    compact,
+    fill,
+    fill_scene,
+    prism_measure,
+    prism_scene,
+)  # fmt: skip
 
 __all__ = ["SceneFile", "FillStage", "CompactStage", "load", "parse", "run", "StageResult"]
 
-_TABLES = {"bed", "grading", "contact", "stage", "output"}
+_TABLES = {"bed", "prism", "grading", "contact", "stage", "output"}
 _BED = {f.name for f in dataclasses.fields(FillSpec)} - {"grading"}
+_PRISM = {f.name for f in dataclasses.fields(PrismSpec)} - {"grading"}
 _GRADING = {f.name for f in dataclasses.fields(Grading)}
 _CONTACT = {"k_c", "beta", "friction", "kappa_t", "v_eps", "g"}
 _OUTPUT = {"n_saves"}
@@ -94,11 +111,12 @@ class CompactStage:
 
 @dataclasses.dataclass(frozen=True)
 class SceneFile:
-    """A validated scene file: the bed, the contact parameters, the stages (a fill first,
-    then any compactions), the number of saves per stage and the file's own dict (recorded
-    with a run's results, so that it can be replayed)."""
+    """A validated scene file: the bed (a box, :class:`FillSpec`, or a ballast prism,
+    :class:`PrismSpec`), the contact parameters, the stages (a fill first, then any
+    compactions), the number of saves per stage and the file's own dict (recorded with a
+    run's results, so that it can be replayed)."""
 
-    bed: FillSpec
+    bed: FillSpec | PrismSpec
     params: Params
     stages: tuple[FillStage | CompactStage, ...]
     n_saves: int
@@ -127,16 +145,24 @@ def parse(doc: dict, where: str = "scene") -> SceneFile:
     if not isinstance(doc, dict):
         raise SceneFileError(f"{where}: expected a table of tables; got {type(doc).__name__}")
     _known(doc, _TABLES, where)
+    if "bed" in doc and "prism" in doc:
+        raise SceneFileError(f"{where}: [bed] (a box) and [prism] are alternatives; give one")
+    prism = _table(doc, "prism", where) if "prism" in doc else None
     bed = _table(doc, "bed", where)
     grading = _table(doc, "grading", where)
     contact = _table(doc, "contact", where)
     output = _table(doc, "output", where)
     _known(bed, _BED, f"{where}: [bed]")
+    if prism is not None:
+        _known(prism, _PRISM, f"{where}: [prism]")
     _known(grading, _GRADING, f"{where}: [grading]")
     _known(contact, _CONTACT, f"{where}: [contact]")
     _known(output, _OUTPUT, f"{where}: [output]")
     grading_obj = _build(Grading, _tuples(grading), f"{where}: [grading]")
-    spec = _build(FillSpec, dict(bed, grading=grading_obj), f"{where}: [bed]")
+    if prism is None:
+        spec = _build(FillSpec, dict(bed, grading=grading_obj), f"{where}: [bed]")
+    else:
+        spec = _build(PrismSpec, dict(prism, grading=grading_obj), f"{where}: [prism]")
     params = _build(Params, contact, f"{where}: [contact]")
     n_saves = output.get("n_saves", 50)
     if not (isinstance(n_saves, int) and not isinstance(n_saves, bool) and n_saves >= 0):
@@ -179,7 +205,7 @@ def _build(cls, fields: dict, where: str):
 
 _STAGE_KEYS = {
     "fill": {"kind", "t_max", "accuracy", "settle_speed"},
-    "compact": {"kind", "rest", "accuracy", "settle_speed"}
+    "compact": {"kind", "rest", "accuracy", "settle_speed", "cycles"}
     | {f.name for f in dataclasses.fields(Vibration)},
 }
 
@@ -198,6 +224,13 @@ def _stage(table, where: str) -> FillStage | CompactStage:
         _positive(t_max, "t_max", "s", where)
         return FillStage(t_max=float(t_max), **common)
     vib = {k: v for k, v in table.items() if k in {f.name for f in dataclasses.fields(Vibration)}}
+    if "cycles" in table:  # the vibration's length as a number of cycles
+        if "duration" in table:
+            raise SceneFileError(f"{where}: give duration or cycles, not both")
+        _positive(table["cycles"], "cycles", "-", where)
+        frequency = table.get("frequency", Vibration().frequency)
+        _positive(frequency, "frequency", "Hz", where)
+        vib["duration"] = float(table["cycles"]) / float(frequency)
     vibration = _build(Vibration, _tuples(vib), f"{where} (compact)")
     rest = table.get("rest", 1.0)
     _positive(rest, "rest", "s", where)
@@ -238,7 +271,16 @@ def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
     """Run the stages of `scene_file` in order, each from the state the last left."""
     from . import metrics
 
-    scene, state, _ = fill_scene(scene_file.bed, scene_file.params)
+    bed = scene_file.bed
+    if isinstance(bed, PrismSpec):
+        scene, state, _ = prism_scene(bed, scene_file.params)
+        measure = lambda scene, state: prism_measure(scene, state, bed)  # noqa: E731
+    else:
+        scene, state, _ = fill_scene(bed, scene_file.params)
+        measure = lambda scene, state: (  # noqa: E731
+            float(metrics.bed_height(scene, state)),
+            float(metrics.porosity(scene, state)),
+        )
     results = []
     for stage in scene_file.stages:
         start = state
@@ -249,15 +291,14 @@ def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
                 accuracy=stage.accuracy,
             )  # fmt: skip
             scene, state = out.scene, out.final
-            summary = dict(
-                bed_height=float(metrics.bed_height(scene, state)),
-                porosity=float(metrics.porosity(scene, state)),
-            )
+            height, porosity = measure(scene, state)
+            summary = dict(bed_height=height, porosity=porosity)
             results.append(StageResult("fill", out, _headline(out, summary), start))
         else:
             comp = compact(
                 scene, state, stage.vibration, rest=stage.rest, settle_speed=stage.settle_speed,
                 accuracy=stage.accuracy, n_saves=scene_file.n_saves, progress=progress,
+                measure=measure,
             )  # fmt: skip
             out = comp.run
             scene, state = out.scene, out.final  # the next compaction sets its own motion

@@ -9,6 +9,7 @@ returns the figure). This module imports the core; the core never imports it.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -19,8 +20,9 @@ from matplotlib.figure import Figure
 
 from ._geometry import Shapes, world_vertices
 from ._metrics import ForceChains
+from .metrics import unit_of
 
-__all__ = ["plot_grains", "plot_force_chains", "plot_series", "save"]
+__all__ = ["plot_grains", "plot_force_chains", "plot_series", "animate", "save"]
 
 
 def _new_axes(ax: Axes | None, figsize=(6.0, 4.5)) -> Axes:
@@ -127,6 +129,8 @@ def plot_series(
     series: Mapping[str, np.ndarray],
     ax: Sequence[Axes] | Axes | None = None,
     time_label: str = "t (s)",
+    units: Mapping[str, str] | None = None,
+    stages=None,
 ) -> Figure:
     """Plot metric time series, one subplot per entry, sharing the time axis.
 
@@ -135,9 +139,13 @@ def plot_series(
     - `times`: ``(T,)`` times (s).
     - `series`: name -> ``(T,)`` values, e.g. from :func:`~jaxballast._metrics.series`.
     - `ax`: one axes per series (or a single axes for a single series); new when ``None``.
+    - `units`: name -> unit for the y labels (default :func:`jaxballast.metrics.unit_of`;
+      a name without a known unit is an error, so no axis goes unlabelled).
+    - `stages`: ``(T,)`` stage numbers: a dashed line marks where each later stage starts.
 
     **Returns:** the figure.
     """
+    unit = (lambda n: units[n]) if units is not None else unit_of
     names = list(series)
     if not names:
         raise ValueError("plot_series: series is empty")
@@ -149,12 +157,104 @@ def plot_series(
         if len(axes) != len(names):
             raise ValueError(f"plot_series: {len(names)} series but {len(axes)} axes")
     t = np.asarray(times)
+    labels = {name: f"{name} ({unit(name)})" for name in names}
+    starts = []
+    if stages is not None:
+        st = np.asarray(stages)
+        starts = t[1:][st[1:] != st[:-1]]
     for a, name in zip(axes, names, strict=True):
         a.plot(t, np.asarray(series[name]))
-        a.set_ylabel(name)
+        a.set_ylabel(labels[name])
         a.grid(True, alpha=0.3)
+        for x in starts:
+            a.axvline(x, color="0.4", linestyle="--", linewidth=0.8)
     axes[-1].set_xlabel(time_label)
     return axes[0].figure
+
+
+def animate(
+    shapes: Shapes,
+    qs,
+    times,
+    path,
+    values=None,
+    label: str = "",
+    cmap: str = "viridis",
+    fps: int = 10,
+    overwrite: bool = False,
+    dpi: int = 100,
+) -> Path:
+    """Write an animation of a run: one frame per saved time, the grains coloured by a
+    per-grain value on one colour scale for the whole run.
+
+    **Arguments:**
+
+    - `shapes`, `qs`: bodies and ``(T, bodies, 3)`` poses, boundaries included (m, m, rad).
+    - `times`: ``(T,)`` times (s), shown in each frame's title.
+    - `path`: ``.gif`` (Pillow, which matplotlib brings) or ``.mp4`` (needs ffmpeg on the
+      ``PATH``: an error says so before any frame is drawn).
+    - `values`: ``(T, grains)`` or ``(T, bodies)`` values (e.g. speeds, m/s), colour bar
+      labelled `label`; ``None``: one colour.
+    - `fps`: frames per second, an integer >= 1; `overwrite`: replace an existing file.
+
+    **Returns:** the path written. The file appears whole or not at all (written beside it,
+    then renamed).
+    """
+    from matplotlib import animation
+
+    path = Path(path)
+    qs, times = np.asarray(qs), np.asarray(times)
+    if qs.ndim != 3 or qs.shape[0] != times.shape[0] or qs.shape[0] == 0:
+        raise ValueError(f"animate: qs must be (T, bodies, 3) with T = len(times) >= 1; got "
+                         f"{qs.shape} and {times.shape}")  # fmt: skip
+    if not (isinstance(fps, int) and fps >= 1):
+        raise ValueError(f"animate: fps must be an integer >= 1; got {fps!r}")
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        writer = animation.PillowWriter(fps=fps)
+    elif suffix == ".mp4":
+        if not animation.writers.is_available("ffmpeg"):
+            raise RuntimeError(f"animate: {path} needs ffmpeg, which is not on the PATH; "
+                               "write a .gif instead")  # fmt: skip
+        writer = animation.FFMpegWriter(fps=fps)
+    else:
+        raise ValueError(f"animate: path must end in .gif or .mp4; got {path.name!r}")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    grain = np.asarray(shapes.inv_mass) > 0
+    frames = None if values is None else np.stack([_grain_values(v, grain) for v in values])
+    ax = plot_grains(shapes, qs[0], None if frames is None else frames[0], label, cmap)
+    grains = ax.collections[0]
+    walls = ax.collections[1] if len(ax.collections) > 1 else None
+    if frames is not None:
+        grains.set_clim(float(np.min(frames)), float(np.max(frames)))
+    lo = np.min([np.min(np.asarray(world_vertices(shapes, q))[np.asarray(shapes.vmask)], 0)
+                 for q in qs], 0)  # fmt: skip
+    hi = np.max([np.max(np.asarray(world_vertices(shapes, q))[np.asarray(shapes.vmask)], 0)
+                 for q in qs], 0)  # fmt: skip
+    pad = 0.02 * float(np.max(hi - lo))
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+
+    def draw(k):
+        grains.set_verts(_polygons(shapes, qs[k], grain))
+        if walls is not None:
+            walls.set_verts(_polygons(shapes, qs[k], ~grain))
+        if frames is not None:
+            grains.set_array(frames[k])
+        ax.set_title(f"t = {float(times[k]):.3f} s")
+        return (grains,)
+
+    anim = animation.FuncAnimation(ax.figure, draw, frames=len(times), blit=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        anim.save(str(tmp), writer=writer, dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
 
 
 def save(fig: Figure | Axes, path, overwrite: bool = False, dpi: int = 150) -> Path:

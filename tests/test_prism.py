@@ -7,13 +7,13 @@ import shapely
 from helpers import to_shapely
 
 import jaxballast as jb
+from jaxballast import scenefile
 from jaxballast.scenes import (
     PrismSpec,
-    fill,
     place_in_region,
     prism_core,
+    prism_measure,
     prism_polygon,
-    prism_scene,
 )
 
 SMALL = PrismSpec(crest_width=0.2, height=0.12, slope=1.5, seed=1)
@@ -70,14 +70,26 @@ def test_a_region_narrower_than_a_grain_is_refused():
         place_in_region(polys, tri[::-1], 0.05, 0)
 
 
-def test_a_small_prism_fills_on_its_subgrade():
-    """Grains (the number from the prism's area) dropped into a 0.2 m crest, 0.12 m high
-    prism settle on the subgrade: no grain leaves the subgrade, the heap is lower than the
-    placed rows and no higher than the prism plus a grain, and most of the grains lie in the
-    prism's outline (the shoulders slump towards the grains' angle of repose)."""
-    scene, state, region = prism_scene(SMALL)
+def test_a_small_prism_fills_on_its_subgrade_from_a_scene_file():
+    """A scene file with a ``[prism]`` table: grains (the number from the prism's area)
+    dropped into a 0.2 m crest, 0.12 m high prism settle on the subgrade: no grain passes
+    the kerbs, the heap is lower than the placed rows and no higher than the prism plus a
+    grain, and most of the grains lie in the prism's outline (the shoulders slump towards
+    the grains' angle of repose). The stage reports the crest height and the core's porosity
+    (:func:`prism_measure`); the box's bed metrics refuse a prism (no container)."""
+    doc = {
+        "prism": dict(
+            crest_width=SMALL.crest_width, height=SMALL.height, slope=SMALL.slope, seed=SMALL.seed
+        ),  # fmt: skip
+        "stage": [dict(kind="fill", t_max=3.0, accuracy="stable")],
+        "output": dict(n_saves=5),
+    }
+    sf = scenefile.parse(doc)
+    assert sf.bed == SMALL
+    (result,) = scenefile.run(sf)
+    run = result.run
+    scene, state = run.scene, result.initial
     assert scene.n_boundaries == 3 and scene.n_grains >= 15
-    run = fill(scene, state, t_max=3.0, n_saves=5, accuracy="stable")
     assert int(run.solution.status) == 0 and bool(run.solution.settled)
     q = np.asarray(run.final.q)
     kerb = np.asarray(scene.motion.pose0)[1:, 0]  # the kerbs end the subgrade
@@ -85,11 +97,16 @@ def test_a_small_prism_fills_on_its_subgrade():
     assert np.mean(q[:, 1]) < np.mean(np.asarray(state.q)[:, 1])
     d_max = 2 * float(np.max(scene.shapes.radius[: scene.n_grains]))
     assert np.max(q[:, 1]) < SMALL.height + d_max
-    outline = to_shapely(region).buffer(0.5 * d_max)
+    outline = to_shapely(prism_polygon(SMALL)).buffer(0.5 * d_max)
     inside = np.mean([outline.contains(shapely.Point(x, y)) for x, y, _ in q])
     assert inside > 0.8, inside
-    # no container: the box's bed metrics refuse, the core gives a porosity
+    # the stage's metrics: the crest height and the core's porosity
+    height, porosity = prism_measure(scene, run.final, SMALL)
+    assert result.metrics["bed_height"] == height and result.metrics["porosity"] == porosity
+    assert 0.3 * SMALL.height < height < SMALL.height + d_max
+    assert 0.05 < porosity < 0.6
+    # no container: the box's bed metrics refuse
     with pytest.raises(ValueError, match="container"):
         jb.metrics.porosity(scene, run.final)
-    core = prism_core(SMALL, top=0.5 * SMALL.height)
-    assert 0.05 < float(jb.metrics.porosity(scene, run.final, region=core)) < 0.6
+    core = prism_core(SMALL, top=height - float(jb.metrics.mean_grain_size(scene)))
+    assert float(jb.metrics.porosity(scene, run.final, region=core)) == porosity

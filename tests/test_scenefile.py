@@ -11,6 +11,7 @@ import pytest
 import jaxballast as jb
 from jaxballast import cli, scenefile
 from jaxballast.scenefile import CompactStage, FillStage, SceneFileError
+from jaxballast.scenes import PrismSpec
 
 EXAMPLES = sorted((Path(jb.__file__).parent / "scenes" / "examples").glob("*.toml"))
 
@@ -49,7 +50,10 @@ def test_every_shipped_example_parses():
         sf = scenefile.load(path)
         assert isinstance(sf.stages[0], FillStage), path
         assert all(isinstance(s, CompactStage) for s in sf.stages[1:]), path
-        assert sf.bed.n_grains == 300 and sf.source["bed"]["n_grains"] == 300
+        if "prism" in sf.source:
+            assert isinstance(sf.bed, PrismSpec) and sf.bed.crest_width == 0.6, path
+        else:
+            assert sf.bed.n_grains == 300 and sf.source["bed"]["n_grains"] == 300
 
 
 def test_values_reach_the_typed_objects():
@@ -89,6 +93,24 @@ def _doc(text):
         (lambda d: d["stage"][0].update(accuracy=2.0), r"accuracy must be a number in \(0, 1\)"),
         (lambda d: d["stage"].reverse(), r"the first stage, and only the first, must be a fill"),
         (lambda d: d["output"].update(n_saves=-1), r"n_saves must be an integer >= 0"),
+        (lambda d: d["stage"][1].update(cycles=5), r"give duration or cycles, not both"),
+        (
+            lambda d: d["stage"][1].update(cycles=-1) or d["stage"][1].pop("duration"),
+            r"cycles must be a number > 0",
+        ),  # fmt: skip
+        (lambda d: d.update(prism={"height": 0.2}), r"\[bed\] \(a box\) and \[prism\] are"),
+        (
+            lambda d: d.update(prism={"shoulder": 1.5}) or d.pop("bed"),
+            r"\[prism\]: unknown key 'shoulder'",
+        ),  # fmt: skip
+        (
+            lambda d: d.update(prism={"slope": 0.0}) or d.pop("bed"),
+            r"\[prism\]: PrismSpec\.slope must be finite and > 0",
+        ),  # fmt: skip
+        (
+            lambda d: d.update(prism={"crest_width": "wide"}) or d.pop("bed"),
+            r"\[prism\]: PrismSpec\.crest_width must be",
+        ),  # fmt: skip
     ],
 )
 def test_bad_scene_files_name_the_key(edit, match):
@@ -96,6 +118,14 @@ def test_bad_scene_files_name_the_key(edit, match):
     edit(doc)
     with pytest.raises(SceneFileError, match=match):
         scenefile.parse(doc)
+
+
+def test_a_vibration_given_in_cycles_lasts_cycles_periods():
+    doc = _doc(TINY)
+    doc["stage"][1].pop("duration")
+    doc["stage"][1].update(cycles=7, ramp=0.05)
+    v = scenefile.parse(doc).stages[1].vibration
+    assert v.duration == pytest.approx(7 / 35.0) and v.frequency == 35.0
 
 
 def test_unreadable_and_malformed_files_name_the_file(tmp_path):
@@ -111,7 +141,7 @@ def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
     path = tmp_path / "tiny.toml"
     path.write_text(TINY)
     out = tmp_path / "result"
-    assert cli.main(["run", str(path), "--out", str(out)]) == 0
+    assert cli.main(["run", str(path), "--out", str(out), "--animate"]) == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["scene"] == _doc(TINY)  # replayable from its outputs
     fill, comp = doc["stages"]
@@ -129,6 +159,9 @@ def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
     scene, state = jb.load(out / "state.npz")
     assert scene.n_grains == 10 and float(state.t) == pytest.approx(comp["t_end"])
     assert "wrote" in capsys.readouterr().out
+    for name in ("final.png", "series.png"):  # pictures of the result
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    assert (out / "animation.gif").read_bytes()[:6] == b"GIF89a"
     # an existing result is refused before any work (exit 2), and so is a bad file
     assert cli.main(["run", str(path), "--out", str(out)]) == 2
     assert "already holds a result" in capsys.readouterr().err

@@ -80,10 +80,48 @@ def test_plot_series(bed, tmp_path):
     t = np.linspace(0.0, 1.0, 20)
     series = {"porosity": 0.4 - 0.05 * t, "kinetic_energy": np.exp(-t), "cog_height": 1 - 0.1 * t}
     fig = viz.plot_series(t, series)
-    assert [a.get_ylabel() for a in fig.axes] == list(series)
+    labels = [a.get_ylabel() for a in fig.axes]
+    assert labels == ["porosity (-)", "kinetic_energy (J/m)", "cog_height (m)"]
+    assert fig.axes[-1].get_xlabel() == "t (s)"
     _png_ok(viz.save(fig, tmp_path / "series.png"))
     with pytest.raises(ValueError, match="axes"):
         viz.plot_series(t, series, ax=fig.axes[:2])
+    # every axis has a unit: an unknown series needs one given
+    with pytest.raises(KeyError, match="no unit known"):
+        viz.plot_series(t, {"mystery": t})
+    fig = viz.plot_series(
+        t, {"mystery": t, "base_fy": t}, units={"mystery": "kg", "base_fy": "N/m"}
+    )
+    assert [a.get_ylabel() for a in fig.axes] == ["mystery (kg)", "base_fy (N/m)"]
+    # stage starts are marked on every axes
+    stages = np.where(t < 0.5, 1.0, 2.0)
+    fig = viz.plot_series(t, {"porosity": t, "left_wall_mz": t}, stages=stages)
+    assert fig.axes[1].get_ylabel() == "left_wall_mz (N)"
+    for ax in fig.axes:
+        marks = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
+        assert len(marks) == 1 and marks[0].get_xdata()[0] == pytest.approx(t[t >= 0.5][0])
+
+
+def test_animate_writes_a_gif_frame_by_frame(bed, tmp_path):
+    """Five frames of the bed moving right, coloured by a value: a GIF of five frames; an
+    existing file, a bad suffix or shapes that disagree are refused before any frame."""
+    from PIL import Image
+
+    shapes, q = bed
+    qs = np.stack([np.asarray(q) + np.array([0.1 * k, 0.0, 0.05 * k]) for k in range(5)])
+    values = np.arange(5.0)[:, None] * np.ones((5, 3))
+    path = viz.animate(shapes, qs, np.linspace(0, 0.4, 5), tmp_path / "run.gif", values, "v")
+    with Image.open(path) as gif:
+        assert gif.format == "GIF" and gif.n_frames == 5
+    size = path.stat().st_size
+    with pytest.raises(FileExistsError):
+        viz.animate(shapes, qs, np.linspace(0, 0.4, 5), path)
+    assert path.stat().st_size == size
+    with pytest.raises(ValueError, match=".gif or .mp4"):
+        viz.animate(shapes, qs, np.linspace(0, 0.4, 5), tmp_path / "run.avi")
+    with pytest.raises(ValueError, match="T = len"):
+        viz.animate(shapes, qs, np.linspace(0, 0.4, 4), tmp_path / "other.gif")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.gif"]  # no partial files
 
 
 def test_save_refuses_to_overwrite(bed, tmp_path):

@@ -10,10 +10,12 @@ from ._fill import place_above as place_above
 from ._fill import place_in_region as place_in_region
 from ._prism import PrismSpec as PrismSpec
 from ._prism import prism_core as prism_core
+from ._prism import prism_measure as prism_measure
 from ._prism import prism_polygon as prism_polygon
 from ._prism import prism_scene as prism_scene
 
 __all__ = [
     "FillSpec", "fill_scene", "fill", "place_above", "place_in_region", "PrismSpec",
-    "prism_polygon", "prism_core", "prism_scene", "Vibration", "Compaction", "compact",
+    "prism_polygon", "prism_core", "prism_measure", "prism_scene", "Vibration", "Compaction",
+    "compact",
 ]  # fmt: skip

@@ -100,20 +100,28 @@ def compact(
     accuracy: float | str = DEFAULT_ACCURACY,
     n_saves: int = 50,
     progress: bool = False,
+    measure=None,
 ) -> Compaction:
     """Vibrate the boundary bodies ``vibration.bodies`` of a bed from ``state`` (a settled
     one, e.g. from :func:`~jaxballast.scenes.fill`), then let it rest until it settles (the
     kinetic energy of every grain moving at `settle_speed` m/s) or `rest` s after the
     vibration ended. The vibration starts at ``state.t``; the boundaries are back at their
     reference poses, at rest, once it ends. Series (porosity, bed height, energies, speeds,
-    reactions) are saved at `n_saves` times. The scene needs a container (the bed region).
+    reactions) are saved at `n_saves` times. The bed's height and porosity before and after
+    come from ``measure(scene, state) -> (height, porosity)`` (m, -); by default those of
+    the library's bed region, which needs a container (a prism passes
+    :func:`~jaxballast.scenes.prism_measure`).
 
     ``dt`` defaults to the step for `accuracy` (:func:`jaxballast.accurate_step`). Raises
     ``ValueError`` naming the argument for a bad one, before any work."""
     if not isinstance(vibration, Vibration):
         raise ValueError(f"compact: vibration must be a Vibration; got {vibration!r}")
-    if getattr(scene, "container", None) is None:
-        raise ValueError("compact: the scene needs a container (make_scene(container=...))")
+    if measure is None and getattr(scene, "container", None) is None:
+        raise ValueError(
+            "compact: the scene needs a container (make_scene(container=...)) for the bed "
+            "region, or a measure(scene, state) -> (height, porosity)"
+        )
+    measure = _bed if measure is None else measure
     if max(vibration.bodies) >= scene.n_boundaries:
         raise ValueError(
             f"Vibration.bodies must be boundary indices < {scene.n_boundaries} for this scene; "
@@ -139,7 +147,7 @@ def compact(
         shaken, state, vibration.duration + rest, dt, n_saves=n_saves, series=n_saves > 0,
         settle=settle, progress=progress,
     )  # fmt: skip
-    before, after = _bed(scene, state), _bed(run.scene, run.final)
+    before, after = measure(scene, state), measure(run.scene, run.final)
     return Compaction(run, before[0], after[0], before[1], after[1])
 
 

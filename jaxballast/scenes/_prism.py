@@ -11,13 +11,14 @@ import math
 
 import numpy as np
 
+from .. import metrics
 from .._config import Capacity, Params, PhysicsConfig
 from .._grading import Grading, generate_polygons
 from .._scene import default_capacity, make_scene
 from .._simulate import initial_state
 from ._fill import place_in_region
 
-__all__ = ["PrismSpec", "prism_polygon", "prism_core", "prism_scene"]
+__all__ = ["PrismSpec", "prism_polygon", "prism_core", "prism_measure", "prism_scene"]
 
 # Bed area one grain takes in a loose fill, in units of its squared mean size (the same
 # figure the box fill uses to size its walls).
@@ -95,6 +96,22 @@ def prism_core(spec: PrismSpec, top: float | None = None) -> tuple[float, float,
         raise ValueError(f"prism_core: top must be a height > 0 (m); got {top!r}")
     c = spec.crest_width / 2
     return (-c, 0.0, c, float(top))
+
+
+def prism_measure(scene, state, spec: PrismSpec) -> tuple[float, float]:
+    """The crest height and the core's porosity of a prism bed ``(h, n)`` (m, -): `h` the
+    mean top of the grain material over columns about one grain size wide across the crest
+    (:func:`jaxballast.metrics.surface_height`; an empty column counts as the subgrade), `n`
+    the porosity in :func:`prism_core` up to ``h - d`` (``d`` the mean grain size; the loose
+    surface left out, as in a box's bed region); NaN for a core lower than a grain."""
+    d = float(metrics.mean_grain_size(scene))
+    c = spec.crest_width / 2
+    n_columns = max(1, round(spec.crest_width / d))
+    tops = np.asarray(metrics.surface_height(scene, state, np.linspace(-c, c, n_columns + 1)))
+    h = float(np.mean(np.where(np.isfinite(tops), tops, 0.0)))
+    if h - d <= 0:
+        return h, float("nan")
+    return h, float(metrics.porosity(scene, state, region=prism_core(spec, top=h - d)))
 
 
 def prism_scene(
