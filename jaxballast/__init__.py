@@ -32,6 +32,7 @@ from ._io import load as load
 from ._io import load_series as load_series
 from ._io import save as save
 from ._io import save_series as save_series
+from ._io import save_vtk as save_vtk
 from ._scene import Scene as Scene
 from ._scene import make_scene as make_scene
 from ._simulate import Interrupted as Interrupted
@@ -75,6 +76,6 @@ __all__ = [
     "brute_force_pairs", "cell_list_pairs", "chamfer", "contacts_of", "find_pairs",
     "generate_polygons", "initial_state", "load", "load_series", "make_scene",
     "mass_properties", "metrics", "pack_shapes", "park_solve", "park_state",
-    "reference_simulate", "reference_solve", "save", "save_series", "sieve_size", "simulate",
-    "solve", "stable_step", "accurate_step", "validate_polygon", "world_vertices",
+    "reference_simulate", "reference_solve", "save", "save_series", "save_vtk", "sieve_size",
+    "simulate", "solve", "stable_step", "accurate_step", "validate_polygon", "world_vertices",
 ]  # fmt: skip

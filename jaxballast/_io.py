@@ -48,10 +48,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import Capacity, PhysicsConfig
+from ._geometry import world_vertices
 from ._scene import Scene
 from ._state import State
 
-__all__ = ["save", "load", "save_series", "load_series", "atomic_write", "FORMAT", "VERSION"]
+__all__ = [
+    "save", "load", "save_series", "load_series", "save_vtk", "atomic_write", "FORMAT", "VERSION",
+]  # fmt: skip
 
 FORMAT = "jaxballast-state"
 SERIES_FORMAT = "jaxballast-series"
@@ -551,3 +554,84 @@ def _read_series_csv(path: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: every value below the header must be a number") from err
     values = values.reshape(len(body), len(names))
     return {k: values[:, i] for i, k in enumerate(names)}
+
+
+# --------------------------------------------------------------------------------------------
+# VTK (ParaView)
+
+
+def save_vtk(path, scene: Scene, state: State, overwrite: bool = False) -> Path:
+    """Write the bed at `state` as a VTK unstructured grid (``.vtu``, through meshio) for
+    ParaView: every body a polygon cell (grains, then boundaries at the state's time) and
+    every acting contact pair a line between the two bodies' centroids (z = 0; m).
+
+    Cell data, one value per cell: ``kind`` (0 grain, 1 boundary, 2 contact line), ``body``
+    (the body's index; -1 on a line), ``speed`` (centroid speed, m/s; 0 on a line),
+    ``force`` (summed contact force magnitude on the body, or the pair's force on a line,
+    N/m). Point data: ``velocity`` ``(3,)`` of each vertex as a point of its rigid body (m/s).
+
+    The file is written beside `path` and renamed into place (whole or not at all); an
+    existing file is refused unless `overwrite`. **Returns:** the path written."""
+    import meshio
+
+    from . import metrics
+
+    path = Path(path)
+    if path.suffix.lower() != ".vtu":
+        raise ValueError(f"save_vtk: path must end in .vtu; got {path.name!r}")
+    _refuse_existing(path, overwrite)
+    q_all, v_all = (np.asarray(a) for a in metrics.bodies(scene, state))
+    shapes = scene.shapes
+    verts = np.asarray(world_vertices(shapes, jnp.asarray(q_all)))
+    vmask, n_bodies = np.asarray(shapes.vmask), scene.n_bodies
+    per_body = np.asarray(metrics.contact_force_per_grain(scene, state))
+    chains = metrics.force_chains(scene, state, grains_only=False)
+    keep = np.asarray(chains.mask, bool)
+    start, end = np.asarray(chains.start)[keep], np.asarray(chains.end)[keep]
+    points, blocks, offset = [], {}, 0
+    point_v = []
+    for b in range(n_bodies):
+        p = verts[b][vmask[b]]
+        rel = p - q_all[b, :2]
+        vel = v_all[b, :2] + v_all[b, 2] * np.stack([-rel[:, 1], rel[:, 0]], -1)
+        points.append(p)
+        point_v.append(vel)
+        blocks.setdefault(len(p), []).append((b, np.arange(offset, offset + len(p))))
+        offset += len(p)
+    line_pts = np.concatenate([start, end]) if len(start) else np.zeros((0, 2))
+    points.append(line_pts)
+    point_v.append(np.zeros_like(line_pts))
+    xyz = np.concatenate(points)
+    xyz = np.concatenate([xyz, np.zeros((len(xyz), 1))], 1)
+    vel = np.concatenate(point_v)
+    vel = np.concatenate([vel, np.zeros((len(vel), 1))], 1)
+    speed = np.hypot(v_all[:, 0], v_all[:, 1])
+    grain = np.asarray(shapes.inv_mass) > 0
+    cells, data = [], {"kind": [], "body": [], "speed": [], "force": []}
+    for _, members in sorted(blocks.items()):
+        ids = np.array([b for b, _ in members])
+        cells.append(("polygon", np.stack([nodes for _, nodes in members])))
+        data["kind"].append(np.where(grain[ids], 0, 1).astype(np.int32))
+        data["body"].append(ids.astype(np.int32))
+        data["speed"].append(speed[ids])
+        data["force"].append(per_body[ids])
+    n_lines = len(start)
+    if n_lines:
+        first = offset + np.arange(n_lines)
+        cells.append(("line", np.stack([first, first + n_lines], 1)))
+        data["kind"].append(np.full(n_lines, 2, np.int32))
+        data["body"].append(np.full(n_lines, -1, np.int32))
+        data["speed"].append(np.zeros(n_lines))
+        data["force"].append(np.asarray(chains.magnitude, float)[keep])
+    mesh = meshio.Mesh(xyz, cells, point_data={"velocity": vel}, cell_data=data)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        meshio.write(tmp, mesh, file_format="vtu")
+        os.chmod(tmp, 0o666 & ~umask())
+        _publish(Path(tmp), path, overwrite)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -151,6 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--animate", action="store_true",
         help="also write animation.gif: the grains at every saved time, coloured by speed",
     )  # fmt: skip
+    run.add_argument(
+        "--vtk", action="store_true",
+        help="also write final.vtu (ParaView): the bodies as polygons, the contacts as lines",
+    )  # fmt: skip
     run.set_defaults(func=run_scene)
     return parser
 
@@ -225,12 +229,15 @@ def run_scene(args: argparse.Namespace) -> int:
     """``jaxballast run SCENE.toml``: validate the file and the output folder, run the stages,
     report, write. **Returns:** exit code."""
     from . import scenefile
+    from .scenes import PrismSpec
 
     try:
         sf = scenefile.load(args.scene)
     except scenefile.SceneFileError as err:
         return _refuse(f"{err} (nothing was run)", "run")
     names = RUN_OUTPUTS + (("animation.gif",) if args.animate else ())
+    names += ("final.vtu",) if args.vtk else ()
+    names += () if isinstance(sf.bed, PrismSpec) else ("porosity_map.png",)  # a box's bed
     problem = _check_out(args.out, args.overwrite, names)
     if problem:
         return _refuse(problem, "run")
@@ -259,12 +266,19 @@ def run_scene(args: argparse.Namespace) -> int:
             bed = _bed_figure(last.scene, last.final, "force", title)
             _write_png(folder / "final.png", bed.figure, False)
             _write_png(folder / "series.png", _series_figure(series, series["stage"]), False)
+            if "porosity_map.png" in names:
+                _write_png(folder / "porosity_map.png", _porosity_figure(last.scene, last.final),
+                           False)  # fmt: skip
             if args.animate:
                 from . import viz
 
                 times, qs, speeds = _frames(results)
                 viz.animate(last.scene.shapes, qs, times, folder / "animation.gif", speeds,
                             label="speed (m/s)")  # fmt: skip
+            if args.vtk:
+                from ._io import save_vtk
+
+                save_vtk(folder / "final.vtu", last.scene, last.final)
 
         try:
             _write_outputs(args.out, write, args.overwrite, names)
@@ -581,10 +595,31 @@ def _bed_figure(scene, final, color: str, title: str):
     return ax
 
 
+def _porosity_figure(scene, final):
+    """The local porosity of the bed region (:func:`jaxballast.metrics.bed_region`) in
+    windows about two mean grain sizes square."""
+    from . import metrics, viz
+
+    region = np.asarray(metrics.bed_region(scene, final))
+    d = float(metrics.mean_grain_size(scene))
+    if region[3] <= region[1]:  # a bed lower than a grain has no bed region
+        ax = viz.plot_grains(scene.shapes, metrics.bodies(scene, final)[0])
+        ax.set_title("no local porosity: the bed is lower than a grain")
+        return ax.figure
+    nx = max(1, round((region[2] - region[0]) / (2 * d)))
+    ny = max(1, round((region[3] - region[1]) / (2 * d)))
+    grid = metrics.local_porosity(scene, final, nx, ny, region)
+    ax = viz.plot_porosity_map(grid, region)
+    ax.set_title(f"local porosity, {ny} x {nx} windows of about 2 grain sizes")
+    return ax.figure
+
+
 def _write_png(path: Path, fig, overwrite: bool):
     from ._io import atomic_write
 
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=150), overwrite)
+    atomic_write(
+        path, lambda f: fig.savefig(f, format="png", dpi=150, bbox_inches="tight"), overwrite
+    )
 
 
 def _write_outputs(out: Path, write, overwrite: bool, names=OUTPUTS):

@@ -22,7 +22,9 @@ from ._geometry import Shapes, world_vertices
 from ._metrics import ForceChains
 from .metrics import unit_of
 
-__all__ = ["plot_grains", "plot_force_chains", "plot_series", "animate", "save"]
+__all__ = [
+    "plot_grains", "plot_force_chains", "plot_series", "plot_porosity_map", "animate", "save",
+]  # fmt: skip
 
 
 def _new_axes(ax: Axes | None, figsize=(6.0, 4.5)) -> Axes:
@@ -72,6 +74,7 @@ def plot_grains(
 
     **Returns:** the axes (equal aspect, metres).
     """
+    new = ax is None
     ax = _new_axes(ax)
     grain = np.asarray(shapes.inv_mass) > 0
     grains = PolyCollection(_polygons(shapes, q, grain), edgecolors="k", linewidths=0.4)
@@ -80,7 +83,7 @@ def plot_grains(
     else:
         grains.set_array(_grain_values(values, grain))
         grains.set_cmap(cmap)
-        ax.figure.colorbar(grains, ax=ax, label=label)
+        ax.figure.colorbar(grains, ax=ax, label=label, shrink=0.9)
     ax.add_collection(grains)
     if show_boundaries and not grain.all():
         walls = PolyCollection(_polygons(shapes, q, ~grain), facecolors="0.6", edgecolors="0.3")
@@ -89,6 +92,10 @@ def plot_grains(
     ax.autoscale_view()
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
+    if new:  # a figure of the scene's shape: a wide bed gets a wide, low figure
+        width, height = ax.dataLim.width, ax.dataLim.height
+        if width > 0 and height > 0:
+            ax.figure.set_size_inches(7.5, float(np.clip(6.0 * height / width + 1.5, 2.8, 9.0)))
     return ax
 
 
@@ -170,6 +177,31 @@ def plot_series(
             a.axvline(x, color="0.4", linestyle="--", linewidth=0.8)
     axes[-1].set_xlabel(time_label)
     return axes[0].figure
+
+
+def plot_porosity_map(
+    porosity,
+    region,
+    ax: Axes | None = None,
+    cmap: str = "magma_r",
+) -> Axes:
+    """Draw a local-porosity map: an ``(ny, nx)`` grid of window porosities over `region`
+    ``(x0, y0, x1, y1)`` (m; row 0 at the bottom), e.g. from
+    :func:`jaxballast.metrics.local_porosity`, on a colour scale from 0 to 1 labelled
+    ``porosity (-)``; NaN windows are left blank. **Returns:** the axes (equal aspect, m)."""
+    grid = np.asarray(porosity, dtype=float)
+    if grid.ndim != 2:
+        raise ValueError(f"plot_porosity_map: porosity must be (ny, nx); got {grid.shape}")
+    x0, y0, x1, y1 = (float(v) for v in np.asarray(region).reshape(-1))
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"plot_porosity_map: region must have x1 > x0, y1 > y0; got {region}")
+    ax = _new_axes(ax)
+    image = ax.imshow(grid, origin="lower", extent=(x0, x1, y0, y1), cmap=cmap, vmin=0.0,
+                      vmax=1.0, interpolation="nearest")  # fmt: skip
+    ax.figure.colorbar(image, ax=ax, label="porosity (-)", shrink=0.9)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    return ax
 
 
 def animate(

@@ -607,6 +607,20 @@ def _stack(x, w, h, n, offsets=None, turn=0):
     return out
 
 
+def _rest(polys, boundaries):
+    """0.15 s (β = 0.9) from touching at rest: the solve ends clean with every grain still
+    at rest where it started (x within 1 um, angle within 1e-5 rad; sinking is the test's
+    to check). Returns the scene, the start poses, the solution and the final poses."""
+    scene, q0 = jb.make_scene(polys, boundaries, allow_overlap=True)
+    sol = jb.solve(scene, jb.initial_state(scene, q0), 0.15, 5e-5)
+    assert int(sol.status) == 0, jb.Status.of(sol.status).describe()
+    q, v = np.asarray(sol.final.q), np.asarray(sol.final.v)
+    assert np.max(np.abs(v[:, :2])) < 1e-4 and np.max(np.abs(v[:, 2])) < 1e-3, v
+    np.testing.assert_allclose(q[:, 0], np.asarray(q0)[:, 0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(q[:, 2], np.asarray(q0)[:, 2], rtol=0, atol=1e-5)
+    return scene, q0, sol, q
+
+
 def test_aligned_stacks_stay_at_rest_on_the_weight():
     """Stacks with collinear side faces (10 squares; 5 lying rectangles; 4 standing ones
     shifted sideways by 0.1-3 um, less than and more than their static overlap; 2 squares
@@ -622,13 +636,7 @@ def test_aligned_stacks_stay_at_rest_on_the_weight():
         + _stack(0.6, 0.04, 0.04, 2, turn=3)
     )
     floor = [_rect(-0.1, -0.05, 0.8, 0.0)]
-    scene, q0 = jb.make_scene(polys, floor, allow_overlap=True)
-    sol = jb.solve(scene, jb.initial_state(scene, q0), 0.15, 5e-5)
-    assert int(sol.status) == 0, jb.Status.of(sol.status).describe()
-    q, v = np.asarray(sol.final.q), np.asarray(sol.final.v)
-    assert np.max(np.abs(v[:, :2])) < 1e-4 and np.max(np.abs(v[:, 2])) < 1e-3, v
-    np.testing.assert_allclose(q[:, 0], np.asarray(q0)[:, 0], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(q[:, 2], np.asarray(q0)[:, 2], rtol=0, atol=1e-5)
+    scene, q0, sol, q = _rest(polys, floor)
     # static overlaps: two contacts per interface, c = m* k_c^2 (m* = m/2 between equal
     # grains, m on the floor): the floor sinks n g / (2 k_c^2), the interface above grain
     # j - 1 carries n - j grains and sinks (n - j) g / k_c^2
@@ -660,13 +668,7 @@ def test_sharp_cornered_faces_stay_at_rest_face_to_face():
     offsets = (0.0, 3e-8, -3e-8)
     polys = [_triangle(0.1 * i + dx, 0.0, w, h) for i, dx in enumerate(offsets)]
     supports = [_triangle(0.1 * i, 0.0, w, -h) for i in range(len(offsets))]
-    scene, q0 = jb.make_scene(polys, supports, allow_overlap=True)
-    sol = jb.solve(scene, jb.initial_state(scene, q0), 0.15, 5e-5)
-    assert int(sol.status) == 0, jb.Status.of(sol.status).describe()
-    q, v = np.asarray(sol.final.q), np.asarray(sol.final.v)
-    assert np.max(np.abs(v[:, :2])) < 1e-4 and np.max(np.abs(v[:, 2])) < 1e-3, v
-    np.testing.assert_allclose(q[:, 0], np.asarray(q0)[:, 0], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(q[:, 2], np.asarray(q0)[:, 2], rtol=0, atol=1e-5)
+    scene, q0, sol, q = _rest(polys, supports)
     sink = 9.81 / (2.0 * float(scene.params.k_c) ** 2)
     np.testing.assert_allclose(np.asarray(q0)[:, 1] - q[:, 1], sink, rtol=0.02)
     reaction = np.asarray(jb.metrics.boundary_reactions(scene, sol.final))

@@ -3,6 +3,7 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -332,3 +333,42 @@ def test_garbled_header_is_corrupt(tmp_path, moved):
     bad = _rewrite(None, tmp_path / "bad2.npz", entries)
     with pytest.raises(ValueError, match=r"bad2\.npz is corrupt: its header cannot be read"):
         _io.load(bad)
+
+
+def test_vtk_file_holds_the_bodies_and_the_contact_lines(tmp_path):
+    """Two squares pressed into each other and the floor: one polygon per body at its world
+    vertices (grains then boundaries, with kind, body, speed, force), one line per acting
+    pair between the centroids carrying the pair's force; written whole, never over an
+    existing file, only as .vtu (meshio reads it back)."""
+    import meshio
+    from helpers import square_on
+
+    floor = [np.array([[-0.1, -0.02], [0.3, -0.02], [0.3, 0.0], [-0.1, 0.0]])]
+    grains = [square_on(0.05, -1e-4, 0.04), square_on(0.0899, -1e-4, 0.04)]
+    scene, q0 = jb.make_scene(grains, floor, allow_overlap=True)
+    state = jb.initial_state(scene, q0, jnp.array([[0.1, 0.0, 1.0], [0.0, -0.2, 0.0]]))
+    path = jb.save_vtk(tmp_path / "bed.vtu", scene, state)
+    mesh = meshio.read(path)
+    polys = [(c.data, i) for i, c in enumerate(mesh.cells) if c.type == "polygon"]
+    lines = [(c.data, i) for i, c in enumerate(mesh.cells) if c.type == "line"]
+    bodies = np.concatenate([mesh.cell_data["body"][i] for _, i in polys])
+    assert sorted(bodies.tolist()) == [0, 1, 2]
+    verts = np.asarray(jb.world_vertices(scene.shapes, jb.metrics.bodies(scene, state)[0]))
+    speed = np.hypot(*np.asarray(state.v)[:, :2].T)
+    for data, i in polys:
+        for nodes, b, kind, v in zip(data, mesh.cell_data["body"][i], mesh.cell_data["kind"][i],
+                                     mesh.cell_data["speed"][i], strict=True):  # fmt: skip
+            np.testing.assert_allclose(mesh.points[nodes, :2], verts[b][: len(nodes)])
+            assert kind == (0 if b < 2 else 1)
+            assert v == pytest.approx(speed[b] if b < 2 else 0.0)
+    chains = jb.metrics.force_chains(scene, state, grains_only=False)
+    keep = np.asarray(chains.mask)
+    assert len(lines) == 1 and len(lines[0][0]) == int(keep.sum()) >= 2  # grain-grain, floor
+    np.testing.assert_allclose(
+        np.sort(mesh.cell_data["force"][lines[0][1]]), np.sort(np.asarray(chains.magnitude)[keep])
+    )
+    with pytest.raises(FileExistsError):
+        jb.save_vtk(path, scene, state)
+    with pytest.raises(ValueError, match=".vtu"):
+        jb.save_vtk(tmp_path / "bed.vtk", scene, state)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bed.vtu"]

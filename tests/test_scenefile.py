@@ -141,7 +141,7 @@ def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
     path = tmp_path / "tiny.toml"
     path.write_text(TINY)
     out = tmp_path / "result"
-    assert cli.main(["run", str(path), "--out", str(out), "--animate"]) == 0
+    assert cli.main(["run", str(path), "--out", str(out), "--animate", "--vtk"]) == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["scene"] == _doc(TINY)  # replayable from its outputs
     fill, comp = doc["stages"]
@@ -159,9 +159,10 @@ def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
     scene, state = jb.load(out / "state.npz")
     assert scene.n_grains == 10 and float(state.t) == pytest.approx(comp["t_end"])
     assert "wrote" in capsys.readouterr().out
-    for name in ("final.png", "series.png"):  # pictures of the result
+    for name in ("final.png", "series.png", "porosity_map.png"):  # pictures of the result
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     assert (out / "animation.gif").read_bytes()[:6] == b"GIF89a"
+    assert b"VTKFile" in (out / "final.vtu").read_bytes()[:200]
     # an existing result is refused before any work (exit 2), and so is a bad file
     assert cli.main(["run", str(path), "--out", str(out)]) == 2
     assert "already holds a result" in capsys.readouterr().err

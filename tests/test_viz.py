@@ -102,6 +102,20 @@ def test_plot_series(bed, tmp_path):
         assert len(marks) == 1 and marks[0].get_xdata()[0] == pytest.approx(t[t >= 0.5][0])
 
 
+def test_porosity_map_spans_its_region_on_a_zero_to_one_scale(tmp_path):
+    grid = np.array([[0.2, 0.3, np.nan], [0.4, 0.5, 0.6]])
+    ax = viz.plot_porosity_map(grid, (0.0, 0.1, 0.3, 0.3))
+    image = ax.get_images()[0]
+    assert image.get_extent() == [0.0, 0.3, 0.1, 0.3] and image.get_clim() == (0.0, 1.0)
+    np.testing.assert_array_equal(np.asarray(image.get_array()), grid)
+    assert ax.get_xlabel() == "x (m)" and ax.figure.axes[1].get_ylabel() == "porosity (-)"
+    _png_ok(viz.save(ax.figure, tmp_path / "map.png"))
+    with pytest.raises(ValueError, match="x1 > x0"):
+        viz.plot_porosity_map(grid, (0.0, 0.1, 0.0, 0.3))
+    with pytest.raises(ValueError, match=r"\(ny, nx\)"):
+        viz.plot_porosity_map(grid[0], (0.0, 0.1, 0.3, 0.3))
+
+
 def test_animate_writes_a_gif_frame_by_frame(bed, tmp_path):
     """Five frames of the bed moving right, coloured by a value: a GIF of five frames; an
     existing file, a bad suffix or shapes that disagree are refused before any frame."""
