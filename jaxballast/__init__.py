@@ -28,13 +28,17 @@ from ._geometry import world_vertices as world_vertices
 from ._grading import Grading as Grading
 from ._grading import generate_polygons as generate_polygons
 from ._grading import sieve_size as sieve_size
+from ._io import checkpoint_writer as checkpoint_writer
 from ._io import load as load
+from ._io import load_checkpoint as load_checkpoint
 from ._io import load_series as load_series
 from ._io import save as save
+from ._io import save_checkpoint as save_checkpoint
 from ._io import save_series as save_series
 from ._io import save_vtk as save_vtk
 from ._scene import Scene as Scene
 from ._scene import make_scene as make_scene
+from ._simulate import Checkpoint as Checkpoint
 from ._simulate import Interrupted as Interrupted
 from ._simulate import boundary_reactions as boundary_reactions
 from ._simulate import contacts_of as contacts_of
@@ -76,6 +80,7 @@ __all__ = [
     "brute_force_pairs", "cell_list_pairs", "chamfer", "contacts_of", "find_pairs",
     "generate_polygons", "initial_state", "load", "load_series", "make_scene",
     "mass_properties", "metrics", "pack_shapes", "park_solve", "park_state",
-    "reference_simulate", "reference_solve", "save", "save_series", "save_vtk", "sieve_size",
+    "reference_simulate", "reference_solve", "save", "save_series", "save_vtk", "save_checkpoint",
+    "load_checkpoint", "checkpoint_writer", "Checkpoint", "sieve_size",
     "simulate", "solve", "stable_step", "accurate_step", "validate_polygon", "world_vertices",
 ]  # fmt: skip

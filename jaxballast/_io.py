@@ -37,6 +37,7 @@ import io
 import json
 import math
 import os
+import sys
 import tempfile
 import zipfile
 from collections.abc import Callable, Mapping
@@ -50,10 +51,13 @@ import numpy as np
 from ._config import Capacity, PhysicsConfig
 from ._geometry import world_vertices
 from ._scene import Scene
+from ._simulate import Checkpoint
 from ._state import State
 
 __all__ = [
-    "save", "load", "save_series", "load_series", "save_vtk", "atomic_write", "FORMAT", "VERSION",
+    "save", "load", "save_series", "load_series", "save_vtk", "save_checkpoint",
+    "load_checkpoint", "checkpoint_writer", "save_tree", "load_tree", "atomic_write", "FORMAT",
+    "VERSION",
 ]  # fmt: skip
 
 FORMAT = "jaxballast-state"
@@ -138,6 +142,8 @@ def _encode(node, arrays: list[np.ndarray], names: list[str], where: str):
         return {"array": len(arrays) - 1, "jax": isinstance(node, jax.Array)}
     if node is None or isinstance(node, (bool, int, float, str)):
         return {"value": _encode_scalar(node)}
+    if isinstance(node, dict) and all(isinstance(k, str) for k in node):
+        return {"dict": {k: _encode(v, arrays, names, f"{where}[{k!r}]") for k, v in node.items()}}
     if dataclasses.is_dataclass(node):
         keys = [f.name for f in dataclasses.fields(node)]
     elif isinstance(node, tuple) and hasattr(node, "_fields"):  # NamedTuple
@@ -184,6 +190,8 @@ def _decode(spec, arrays):
     if "sequence" in spec:
         items = [_decode(s, arrays) for s in spec["sequence"]]
         return tuple(items) if spec["tuple"] else items
+    if "dict" in spec:
+        return {k: _decode(s, arrays) for k, s in spec["dict"].items()}
     cls = _resolve(spec["class"])
     fields = {k: _decode(s, arrays) for k, s in spec["fields"].items()}
     return _build(cls, fields)
@@ -635,3 +643,78 @@ def save_vtk(path, scene: Scene, state: State, overwrite: bool = False) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoints of long runs
+
+_CHECKPOINT = "jaxballast-checkpoint"
+
+
+def save_tree(path, obj, overwrite: bool = False) -> Path:
+    """Write a tree of jaxballast objects (dataclasses and modules of the package, tuples,
+    lists, str-keyed dicts, arrays, scalars) to one ``.npz`` file, atomically. Read it back
+    with :func:`load_tree`. **Returns:** the path written."""
+    arrays: list[np.ndarray] = []
+    names: list[str] = []
+    tree = _encode(obj, arrays, names, "tree")
+    header = {"format": _CHECKPOINT, "version": _package_version(), "tree": tree,
+              "names": names}  # fmt: skip
+    entries = {f"a{i:04d}": a for i, a in enumerate(arrays)}
+    entries[_HEADER] = np.asarray(json.dumps(header))
+    return atomic_write(path, lambda f: np.savez(f, **entries), overwrite)
+
+
+def load_tree(path, cls: type | None = None):
+    """Read a file written by :func:`save_tree`; ``ValueError`` naming the file for one
+    that is not whole, or (with `cls`) does not hold a `cls`."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            header = json.loads(str(data[_HEADER][()]))
+            if header.get("format") != _CHECKPOINT:
+                raise ValueError("not a jaxballast checkpoint file")
+            arrays = [data[f"a{i:04d}"] for i in range(len(header["names"]))]
+            obj = _decode(header["tree"], arrays)
+    except _READ_ERRORS as err:
+        raise _corrupt(path, f"cannot be read ({err})") from None
+    if cls is not None and not isinstance(obj, cls):
+        raise _corrupt(path, f"it does not hold a {cls.__name__}")
+    return obj
+
+
+def save_checkpoint(path, checkpoint: Checkpoint, overwrite: bool = False) -> Path:
+    """Write a :class:`~jaxballast.Checkpoint` of a :func:`~jaxballast.simulate` run to one
+    ``.npz`` file, atomically (the file is whole or the old one is left). **Returns:** the
+    path written."""
+    if not isinstance(checkpoint, Checkpoint):
+        raise TypeError(f"save_checkpoint: expected a Checkpoint; got {type(checkpoint).__name__}")
+    return save_tree(path, checkpoint, overwrite)
+
+
+def load_checkpoint(path) -> Checkpoint:
+    """Read a checkpoint written by :func:`save_checkpoint` (or :func:`checkpoint_writer`);
+    ``ValueError`` naming the file for one that is not a whole checkpoint."""
+    return load_tree(path, Checkpoint)
+
+
+def checkpoint_writer(path, every: float | None = None):
+    """A callback for :func:`~jaxballast.simulate`'s ``on_chunk``: it writes the checkpoint
+    to `path` (replacing the previous one, atomically) once model time has advanced by
+    `every` seconds (None: after every chunk) since the last write, and always on Ctrl-C
+    (the last completed chunk)."""
+    if every is not None and not (isinstance(every, (int, float)) and math.isfinite(every)
+                                  and every > 0):  # fmt: skip
+        raise ValueError(f"checkpoint_writer: every must be a time > 0 (s) or None; got {every!r}")
+    last = {"t": -math.inf}
+
+    def write(ckpt: Checkpoint):
+        t = float(ckpt.state.t)
+        interrupted = sys.exc_info()[0] is not None  # called from the Ctrl-C handler
+        if interrupted or every is None or t >= last["t"] + every:
+            save_checkpoint(path, ckpt, overwrite=True)
+            last["t"] = t
+
+    return write

@@ -54,7 +54,7 @@ from .integrators import GrainSolver, Park, SemiImplicitEuler
 
 __all__ = [
     "initial_state", "solve", "simulate", "stable_step", "park_solve", "reference_solve",
-    "reference_simulate", "Interrupted", "REFERENCE_FRICTION",
+    "reference_simulate", "Interrupted", "Checkpoint", "REFERENCE_FRICTION",
 ]  # fmt: skip
 
 REFERENCE_FRICTION = ("regularized", "none")  # friction laws without history
@@ -67,6 +67,27 @@ class Interrupted(KeyboardInterrupt):
     def __init__(self, message, scene=None, state=None):
         super().__init__(message)
         self.scene, self.state = scene, state
+
+
+@dataclasses.dataclass(frozen=True)
+class Checkpoint:
+    """A :func:`simulate` run after a completed chunk: what continuing it exactly needs.
+
+    **Fields:** `scene` (capacities as grown so far); `state` (the state the next chunk
+    starts from, with its contact history); `done` steps completed; `retries` buffer
+    growths so far; `energy_start` (J/m) the energy check's reference; `pieces` the
+    completed chunks ``((t_start, t_end, Solution), ...)``; `run_key` what identifies the
+    run, ``(t0, dt, n_total, n_saves, series, chunk_steps)``: a checkpoint continues only the
+    call that wrote it. Write and read one with :func:`jaxballast.save_checkpoint` and
+    :func:`jaxballast.load_checkpoint`."""
+
+    scene: Scene
+    state: State
+    done: int
+    retries: int
+    energy_start: float
+    pieces: tuple
+    run_key: tuple
 
 
 @eqx.filter_jit
@@ -579,6 +600,8 @@ def simulate(
     allow_unstable: bool = False,
     check_energy: bool = True,
     chunk_steps: int | None = None,
+    on_chunk=None,
+    resume: Checkpoint | None = None,
 ) -> Run:
     """Run ``duration`` seconds in steps of ``dt`` (default :func:`stable_step`) and check
     the result: :func:`solve` with the same arguments, run in chunks of `chunk_steps` steps
@@ -595,6 +618,13 @@ def simulate(
     lifting the bed by 5 % of a mean grain size raise :class:`SimulationError`; Newton
     failures of Park warn; penetrations beyond `warn_depth` of a zone depth, or deeper than
     the zone, warn.
+
+    **Long runs.** ``on_chunk(checkpoint)`` is called after every completed chunk, and on
+    Ctrl-C with the last completed one, with a :class:`Checkpoint`
+    (:func:`jaxballast.checkpoint_writer` writes them to a file). ``resume=checkpoint``
+    continues the run it came from: the same call (scene as first given, state, duration,
+    dt, saves, chunks) with `resume` goes on from the checkpoint and returns what the
+    uninterrupted run would have, bit for bit; a checkpoint of another run is an error.
 
     **Returns:** a :class:`Run` (the scene used, capacities maybe grown; the merged
     :class:`Solution`; the number of buffer retries).
@@ -616,10 +646,19 @@ def simulate(
     grid = np.asarray(save_times(jnp.asarray(t0, dtype), jnp.asarray(h, dtype), n_total, n_saves))
     check = bool(check_energy) and _undriven_damped(scene)
     slack = float(_energy_slack(scene, state)) if check else 0.0
-    e0 = 0.0
-    st = _begin(run.solver, scene, state, jnp.asarray(h, dtype))  # every chunk: one program
-    pieces, retries, done = [], 0, 0
+    key = (t0, float(h), n_total, int(n_saves), bool(series), k)
+    if resume is not None:
+        scene, st, pieces, retries, done, e0 = _resumed(resume, key)
+        if pieces and bool(pieces[-1][2].settled):  # it had stopped: nothing is left to run
+            done = n_total
+    else:
+        e0 = 0.0
+        st = _begin(run.solver, scene, state, jnp.asarray(h, dtype))  # every chunk: one program
+        pieces, retries, done = [], 0, 0
+    point = lambda: Checkpoint(scene, st, done, retries, e0, tuple(pieces), key)  # noqa: E731
     bar = _progress_bar(progress, d)
+    if bar is not None and done:
+        bar.update(done * h)
     try:
         while done < n_total:
             n = min(k, n_total - done)
@@ -636,6 +675,8 @@ def simulate(
                 )  # fmt: skip
                 jax.block_until_ready(sol.final.q)
             except KeyboardInterrupt:
+                if on_chunk is not None and pieces:
+                    on_chunk(point())
                 raise Interrupted(_interrupt_message(st), scene, st) from None
             status = Status.of(sol.status)
             if Status.OVERFLOW in status:
@@ -655,6 +696,10 @@ def simulate(
             pieces.append((float(st.t), chunk_t1, sol))
             done += n
             st = sol.final
+            if on_chunk is not None:  # the chunks so far as one (exact): a checkpoint's size
+                if len(pieces) > 1:  # stays that of one chunk's saves
+                    pieces = [(pieces[0][0], chunk_t1, _merge(pieces, grid, n_saves, series))]
+                on_chunk(point())
             if bar is not None:
                 bar.update(float(st.t) - bar.n - t0)
             if bool(sol.settled):
@@ -672,6 +717,20 @@ def simulate(
         )
     _report_depth(merged.final.flags, warn_depth)
     return Run(scene, merged, retries)
+
+
+def _resumed(ckpt: Checkpoint, key: tuple):
+    """The loop's variables from a checkpoint of the run `key` identifies; an error naming
+    the difference for a checkpoint of another run."""
+    if not isinstance(ckpt, Checkpoint):
+        raise ValueError(f"simulate: resume must be a Checkpoint; got {type(ckpt).__name__}")
+    names = ("t0", "dt", "steps", "n_saves", "series", "chunk_steps")
+    diff = [f"{n} {a!r} (the call: {b!r})" for n, a, b in zip(names, ckpt.run_key, key,
+                                                              strict=True) if a != b]  # fmt: skip
+    if diff:
+        raise ValueError("simulate: the checkpoint is of another run: " + ", ".join(diff))
+    e0 = float(ckpt.energy_start)
+    return ckpt.scene, ckpt.state, list(ckpt.pieces), int(ckpt.retries), int(ckpt.done), e0
 
 
 def _interrupt_message(st: State) -> str:

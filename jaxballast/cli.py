@@ -152,6 +152,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write animation.gif: the grains at every saved time, coloured by speed",
     )  # fmt: skip
     run.add_argument(
+        "--checkpoint-every", type=float, default=None, metavar="SECONDS",
+        help="write a checkpoint to OUT.checkpoints/ once model time advances this much "
+        "(default: after every chunk, about a second of work); Ctrl-C leaves one too",
+    )  # fmt: skip
+    run.add_argument(
+        "--resume", action="store_true",
+        help="continue the unfinished run whose checkpoints are in OUT.checkpoints/",
+    )  # fmt: skip
+    run.add_argument(
         "--vtk", action="store_true",
         help="also write final.vtu (ParaView): the bodies as polygons, the contacts as lines",
     )  # fmt: skip
@@ -235,14 +244,28 @@ def run_scene(args: argparse.Namespace) -> int:
         sf = scenefile.load(args.scene)
     except scenefile.SceneFileError as err:
         return _refuse(f"{err} (nothing was run)", "run")
+    every = args.checkpoint_every
+    if every is not None and not (math.isfinite(every) and every > 0):
+        return _refuse(f"--checkpoint-every must be a time > 0 (s); got {every!r}", "run")
+    checkpoints = Path(str(args.out).rstrip("/") + ".checkpoints")
     names = RUN_OUTPUTS + (("animation.gif",) if args.animate else ())
     names += ("final.vtu",) if args.vtk else ()
     names += () if isinstance(sf.bed, PrismSpec) else ("porosity_map.png",)  # a box's bed
     problem = _check_out(args.out, args.overwrite, names)
     if problem:
         return _refuse(problem, "run")
+    try:
+        scenefile.check_checkpoints(checkpoints, sf, args.resume)
+    except scenefile.SceneFileError as err:
+        return _refuse(f"{err} (nothing was run)", "run")
     with jax.enable_x64(not args.float32):
-        results = scenefile.run(sf, progress=args.progress)
+        try:
+            results = scenefile.run(sf, progress=args.progress, checkpoints=checkpoints,
+                                    every=every, resume=args.resume)  # fmt: skip
+        except KeyboardInterrupt:
+            print(f"jaxballast run: interrupted; resume with --resume (checkpoints in "
+                  f"{checkpoints})", file=sys.stderr)  # fmt: skip
+            return 130
         doc = {
             "scene": sf.source,
             "stages": [dict(kind=r.kind, **r.metrics) for r in results],
@@ -285,6 +308,7 @@ def run_scene(args: argparse.Namespace) -> int:
         except OSError as err:
             why = f"could not write to {args.out}: {err} (nothing was written)"
             return _refuse(why, "run", code=1)
+    shutil.rmtree(checkpoints, ignore_errors=True)  # the run is complete: they are spent
     print(f"wrote {', '.join(str(args.out / n) for n in names)}")
     return 0
 

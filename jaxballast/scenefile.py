@@ -54,6 +54,7 @@ runs the stages in order, each from the state the last one left.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import sys
 from pathlib import Path
@@ -78,7 +79,10 @@ from .scenes import (
     prism_scene,
 )  # fmt: skip
 
-__all__ = ["SceneFile", "FillStage", "CompactStage", "load", "parse", "run", "StageResult"]
+__all__ = [
+    "SceneFile", "FillStage", "CompactStage", "load", "parse", "run", "StageResult",
+    "check_checkpoints",
+]  # fmt: skip
 
 _TABLES = {"bed", "prism", "grading", "contact", "stage", "output"}
 _BED = {f.name for f in dataclasses.fields(FillSpec)} - {"grading"}
@@ -267,9 +271,32 @@ class StageResult:
     initial: Any
 
 
-def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
-    """Run the stages of `scene_file` in order, each from the state the last left."""
+def run(
+    scene_file: SceneFile,
+    progress: bool = False,
+    checkpoints=None,
+    every: float | None = None,
+    resume: bool = False,
+) -> list[StageResult]:
+    """Run the stages of `scene_file` in order, each from the state the last left.
+
+    With a `checkpoints` folder, each stage's run writes a checkpoint there once model time
+    has advanced by `every` s (None: after every chunk) and on Ctrl-C
+    (``stage-K.partial.npz``), and each finished stage its result (``stage-K.done.npz``),
+    beside the scene file's contents (``scene.json``). With `resume`, finished stages are
+    read back and the unfinished one continues from its checkpoint: the results are bit for
+    bit those of an uninterrupted run. The folder must then hold this scene file's
+    checkpoints (an error otherwise); without `resume` it must not hold any."""
     from . import metrics
+    from ._io import atomic_write, checkpoint_writer, load_checkpoint, load_tree, save_tree
+
+    folder = None if checkpoints is None else Path(checkpoints)
+    if folder is not None:
+        check_checkpoints(folder, scene_file, resume)
+        folder.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(scene_file.source, sort_keys=True).encode()
+        if not (folder / "scene.json").exists():
+            atomic_write(folder / "scene.json", lambda f: f.write(text))
 
     bed = scene_file.bed
     if isinstance(bed, PrismSpec):
@@ -282,13 +309,22 @@ def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
             float(metrics.porosity(scene, state)),
         )
     results = []
-    for stage in scene_file.stages:
+    for k, stage in enumerate(scene_file.stages, start=1):
         start = state
+        done = None if folder is None else folder / f"stage-{k}.done.npz"
+        partial = None if folder is None else folder / f"stage-{k}.partial.npz"
+        if resume and done is not None and done.exists():
+            result = load_tree(done, StageResult)
+            results.append(result)
+            scene, state = result.run.scene, result.run.final
+            continue
+        ckpt = dict(on_chunk=None if partial is None else checkpoint_writer(partial, every))
+        ckpt["resume"] = load_checkpoint(partial) if resume and partial.exists() else None
         if isinstance(stage, FillStage):
             out = fill(
                 scene, state, t_max=stage.t_max, settle_speed=stage.settle_speed,
                 n_saves=scene_file.n_saves, progress=progress, series=scene_file.n_saves > 0,
-                accuracy=stage.accuracy,
+                accuracy=stage.accuracy, **ckpt,
             )  # fmt: skip
             scene, state = out.scene, out.final
             height, porosity = measure(scene, state)
@@ -298,7 +334,7 @@ def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
             comp = compact(
                 scene, state, stage.vibration, rest=stage.rest, settle_speed=stage.settle_speed,
                 accuracy=stage.accuracy, n_saves=scene_file.n_saves, progress=progress,
-                measure=measure,
+                measure=measure, **ckpt,
             )  # fmt: skip
             out = comp.run
             scene, state = out.scene, out.final  # the next compaction sets its own motion
@@ -308,7 +344,27 @@ def run(scene_file: SceneFile, progress: bool = False) -> list[StageResult]:
                 peak_acceleration=stage.vibration.peak_acceleration,
             )  # fmt: skip
             results.append(StageResult("compact", out, _headline(out, summary), start))
+        if done is not None:
+            save_tree(done, results[-1], overwrite=True)
+            partial.unlink(missing_ok=True)
     return results
+
+
+def check_checkpoints(folder: Path, scene_file: SceneFile, resume: bool):
+    """The checkpoint folder suits the run: with `resume`, it holds this scene file's; without,
+    it holds none (an unfinished run's checkpoints are never overwritten)."""
+    saved = folder / "scene.json"
+    if not resume:
+        if folder.exists() and any(folder.iterdir()):
+            raise SceneFileError(
+                f"{folder} holds the checkpoints of an unfinished run; resume it (--resume) "
+                "or remove the folder"
+            )
+        return
+    if not saved.exists():
+        raise SceneFileError(f"{folder}: no checkpoints to resume from")
+    if json.loads(saved.read_text()) != json.loads(json.dumps(scene_file.source)):
+        raise SceneFileError(f"{folder} holds the checkpoints of another scene file")
 
 
 def _headline(out, summary: dict) -> dict:

@@ -178,3 +178,85 @@ def test_series_are_saved_inside_the_solve():
     base_fy = -float(s["reactions"][-1, 0, 1])
     assert base_fy == pytest.approx(weight, rel=1e-3)
     assert float(s["contacts"][-1]) >= 4 and float(s["coordination"][-1]) == pytest.approx(1.5)
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints: long runs that survive
+
+
+def _same_run(a, b):
+    """Two runs' saves, final states and steps are bit for bit the same."""
+    for x, y in ((a.solution.ts, b.solution.ts), (a.solution.q, b.solution.q),
+                 (a.solution.v, b.solution.v), (a.final.q, b.final.q), (a.final.v, b.final.v),
+                 (a.final.contacts.xi, b.final.contacts.xi)):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert int(a.solution.steps) == int(b.solution.steps) and a.retries == b.retries
+
+
+def test_a_run_resumed_from_a_checkpoint_file_is_bit_identical(tmp_path):
+    """Checkpoints after each chunk; the one after the second chunk, through a file, resumes
+    the same call to the same saves and final state, bit for bit. A checkpoint of another
+    run (another dt) is refused naming the difference; a damaged file names itself."""
+    scene, state = drop()
+    marks = []
+    full = jb.simulate(scene, state, 0.05, DT, **CHECKED, on_chunk=marks.append)
+    assert [m.done for m in marks] == [100, 200, 300, 400, 500]
+    path = jb.save_checkpoint(tmp_path / "run.ckpt.npz", marks[1])
+    back = jb.load_checkpoint(path)
+    assert back.done == 200 and float(back.state.t) == pytest.approx(0.02)
+    resumed = jb.simulate(scene, state, 0.05, DT, **CHECKED, resume=back)
+    _same_run(resumed, full)
+    with pytest.raises(ValueError, match="another run: dt"):
+        jb.simulate(scene, state, 0.05, 0.5 * DT, **CHECKED, resume=back)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="run.ckpt.npz is corrupt"):
+        jb.load_checkpoint(path)
+
+
+_KILLED = r"""
+import sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, sys.argv[2])
+import jaxballast as jb
+from test_driver import CHECKED, DT, drop
+
+scene, state = drop()
+write = jb.checkpoint_writer(sys.argv[1], every=0.005)
+
+def slow(ckpt):  # a run slow enough to be killed half-way
+    write(ckpt)
+    time.sleep(0.5)
+
+jb.simulate(scene, state, 0.05, DT, **CHECKED, on_chunk=slow)
+"""
+
+
+def test_a_run_killed_with_sigkill_resumes_to_the_same_result(tmp_path):
+    """A run in another process writes checkpoints and is killed with SIGKILL half-way; the
+    checkpoint it left resumes here to exactly the uninterrupted run's result."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    scene, state = drop()
+    full = jb.simulate(scene, state, 0.05, DT, **CHECKED)  # compiled (and cached) first
+    path = tmp_path / "killed.ckpt.npz"
+    here = str(Path(__file__).parent)
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED, str(path), here])
+    try:
+        deadline = time.monotonic() + 240
+        while not path.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert path.exists(), "the run wrote no checkpoint"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL  # killed, not finished
+    ckpt = jb.load_checkpoint(path)
+    assert 0 < ckpt.done < 500
+    _same_run(jb.simulate(scene, state, 0.05, DT, **CHECKED, resume=ckpt), full)

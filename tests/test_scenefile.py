@@ -163,6 +163,13 @@ def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     assert (out / "animation.gif").read_bytes()[:6] == b"GIF89a"
     assert b"VTKFile" in (out / "final.vtu").read_bytes()[:200]
+    assert not (tmp_path / "result.checkpoints").exists()  # spent once the outputs are written
+    # resuming needs checkpoints; a checkpoint interval is a time > 0
+    fresh = str(tmp_path / "fresh")
+    assert cli.main(["run", str(path), "--out", fresh, "--resume"]) == 2
+    assert "no checkpoints to resume from" in capsys.readouterr().err
+    assert cli.main(["run", str(path), "--out", fresh, "--checkpoint-every", "-1"]) == 2
+    assert "--checkpoint-every must be a time > 0" in capsys.readouterr().err
     # an existing result is refused before any work (exit 2), and so is a bad file
     assert cli.main(["run", str(path), "--out", str(out)]) == 2
     assert "already holds a result" in capsys.readouterr().err
@@ -171,3 +178,54 @@ def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
     assert cli.main(["run", str(bad), "--out", str(tmp_path / "other")]) == 2
     assert "FillSpec.n_grains" in capsys.readouterr().err
     assert not (tmp_path / "other").exists()
+
+
+def test_an_interrupted_run_resumes_from_its_checkpoints_bit_for_bit(tmp_path, monkeypatch):
+    """Stage 2 stopped by Ctrl-C after two chunks of 1000 steps (its checkpoint written):
+    the resumed run reads stage 1 back and continues stage 2, ending exactly where the
+    uninterrupted run ends; a folder of checkpoints is never overwritten without resume, and
+    a resume of another scene file is refused."""
+    from jaxballast import _io, _simulate
+
+    # chunks of 1000 steps (each stage of the tiny file is otherwise one chunk)
+    monkeypatch.setattr(_simulate, "_chunk", lambda scene, chunk_steps: 1000)
+    sf = scenefile.parse(_doc(TINY))
+    full = scenefile.run(sf)
+    folder = tmp_path / "ckpt"
+    real = _io.checkpoint_writer
+
+    def interrupting(path, every=None):
+        write, calls = real(path, every), []
+
+        def call(ckpt):
+            write(ckpt)
+            calls.append(1)
+            if "stage-2" in str(path) and len(calls) == 2:
+                raise KeyboardInterrupt
+
+        return call
+
+    monkeypatch.setattr(_io, "checkpoint_writer", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        scenefile.run(sf, checkpoints=folder)
+    monkeypatch.setattr(_io, "checkpoint_writer", real)
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "scene.json", "stage-1.done.npz", "stage-2.partial.npz",
+    ]  # fmt: skip
+    with pytest.raises(SceneFileError, match="unfinished run"):
+        scenefile.run(sf, checkpoints=folder)
+    other = _doc(TINY)
+    other["bed"]["seed"] = 2
+    with pytest.raises(SceneFileError, match="another scene file"):
+        scenefile.run(scenefile.parse(other), checkpoints=folder, resume=True)
+    assert _io.load_checkpoint(folder / "stage-2.partial.npz").done == 2000
+    resumed = scenefile.run(sf, checkpoints=folder, resume=True)
+    assert [r.metrics for r in resumed] == [r.metrics for r in full]
+    for a, b in zip(resumed, full, strict=True):
+        for x, y in ((a.run.solution.q, b.run.solution.q), (a.run.final.q, b.run.final.q),
+                     (a.run.final.v, b.run.final.v)):  # fmt: skip
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        for key in b.run.solution.series:
+            np.testing.assert_array_equal(
+                np.asarray(a.run.solution.series[key]), np.asarray(b.run.solution.series[key])
+            )

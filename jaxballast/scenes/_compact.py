@@ -101,6 +101,8 @@ def compact(
     n_saves: int = 50,
     progress: bool = False,
     measure=None,
+    on_chunk=None,
+    resume=None,
 ) -> Compaction:
     """Vibrate the boundary bodies ``vibration.bodies`` of a bed from ``state`` (a settled
     one, e.g. from :func:`~jaxballast.scenes.fill`), then let it rest until it settles (the
@@ -111,6 +113,8 @@ def compact(
     come from ``measure(scene, state) -> (height, porosity)`` (m, -); by default those of
     the library's bed region, which needs a container (a prism passes
     :func:`~jaxballast.scenes.prism_measure`).
+
+    `on_chunk` and `resume` are :func:`jaxballast.simulate`'s (checkpoints of the run).
 
     ``dt`` defaults to the step for `accuracy` (:func:`jaxballast.accurate_step`). Raises
     ``ValueError`` naming the argument for a bad one, before any work."""
@@ -145,7 +149,7 @@ def compact(
     settle = Settle(kinetic_energy=0.5 * mass * settle_speed**2, min_time=vibration.duration)
     run = simulate(
         shaken, state, vibration.duration + rest, dt, n_saves=n_saves, series=n_saves > 0,
-        settle=settle, progress=progress,
+        settle=settle, progress=progress, on_chunk=on_chunk, resume=resume,
     )  # fmt: skip
     before, after = measure(scene, state), measure(run.scene, run.final)
     return Compaction(run, before[0], after[0], before[1], after[1])
