@@ -222,3 +222,46 @@ def test_every_effect_on_with_zero_coefficients_matches_all_off():
     without = trajectory(scene.with_config(**ALL_OFF), state)
     np.testing.assert_allclose(with_zero, without, rtol=0, atol=1e-12)
     assert np.abs(reference() - without).max() > 1e-6
+
+
+def _example_stage_scenes():
+    """``(example name, stage kind, scene, state)`` for every stage of every shipped example,
+    the bed shrunk to a few grains (the static configuration, which decides the program, does
+    not depend on the grain count)."""
+    import dataclasses
+    from pathlib import Path
+
+    from jaxballast import scenefile
+    from jaxballast.scenefile import CompactStage
+    from jaxballast.scenes import FillSpec, fill_scene, prism_scene, vibrated_scene
+
+    examples = sorted((Path(jb.__file__).parent / "scenes" / "examples").glob("*.toml"))
+    out = []
+    for path in examples:
+        sf = scenefile.load(path)
+        spec = dataclasses.replace(sf.bed, n_grains=4)
+        build = fill_scene if isinstance(spec, FillSpec) else prism_scene
+        scene, state, _ = build(spec, sf.params)
+        for stage in sf.stages:
+            if isinstance(stage, CompactStage):
+                shaken = vibrated_scene(scene, stage.vibration, 1.0)
+                out.append((path.stem, "compact", shaken, state))
+            else:
+                out.append((path.stem, "fill", scene, state))
+    return out
+
+
+def test_every_shipped_example_traces_only_the_effects_its_stages_use():
+    """For each stage of each shipped scene file, the program of one step holds the scopes
+    of exactly the effects the stage uses: gravity, damping and stick-slip friction always
+    (the files' contact laws), moving boundaries only while a compaction vibrates them."""
+    stages = _example_stage_scenes()
+    assert {kind for _, kind, _, _ in stages} == {"fill", "compact"} and len(stages) >= 8
+    for name, kind, scene, st in stages:
+        y = Kin(st.q, st.v, jnp.zeros((), st.q.dtype))
+        jaxpr = eqx.filter_make_jaxpr(_step)(scene, st.t, y, st.contacts)[0].jaxpr
+        _, _, scopes, _ = census(jaxpr)
+        on = {"gravity": True, "damping": True, "friction": True,
+              "moving_boundaries": kind == "compact"}  # fmt: skip
+        for effect in EFFECTS:
+            assert (effect in scopes) == on[effect], (name, kind, effect)

@@ -3,6 +3,7 @@
 from ._compact import Compaction as Compaction
 from ._compact import Vibration as Vibration
 from ._compact import compact as compact
+from ._compact import vibrated_scene as vibrated_scene
 from ._fill import FillSpec as FillSpec
 from ._fill import fill as fill
 from ._fill import fill_scene as fill_scene
@@ -17,5 +18,5 @@ from ._prism import prism_scene as prism_scene
 __all__ = [
     "FillSpec", "fill_scene", "fill", "place_above", "place_in_region", "PrismSpec",
     "prism_polygon", "prism_core", "prism_measure", "prism_scene", "Vibration", "Compaction",
-    "compact",
+    "compact", "vibrated_scene",
 ]  # fmt: skip

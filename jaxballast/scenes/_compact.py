@@ -15,7 +15,7 @@ from .._simulate import simulate
 from .._state import Run, Settle, State
 from .._timestep import DEFAULT_ACCURACY, step_for
 
-__all__ = ["Vibration", "Compaction", "compact"]
+__all__ = ["Vibration", "Compaction", "compact", "vibrated_scene"]
 
 _G = 9.81  # m/s^2, for the peak acceleration ratio only
 
@@ -135,15 +135,7 @@ def compact(
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"compact: {name} must be > 0; got {value!r}")
     t0 = float(state.t)
-    amplitude = np.zeros((scene.n_boundaries, 3))
-    phase = np.zeros((scene.n_boundaries, 3))
-    for b in vibration.bodies:
-        amplitude[b, :2] = vibration.amplitude
-        phase[b, :2] = vibration.phase
-    shaken = scene.with_motion(
-        amplitude=amplitude, frequency=vibration.frequency, phase=phase, t_start=t0,
-        t_end=t0 + vibration.duration, ramp=vibration.ramp,
-    )  # fmt: skip
+    shaken = vibrated_scene(scene, vibration, t0)
     dt = step_for(shaken, accuracy) if dt is None else dt
     mass = float(np.asarray(scene.shapes.mass[: scene.n_grains]).sum())
     settle = Settle(kinetic_energy=0.5 * mass * settle_speed**2, min_time=vibration.duration)
@@ -153,6 +145,21 @@ def compact(
     )  # fmt: skip
     before, after = measure(scene, state), measure(run.scene, run.final)
     return Compaction(run, before[0], after[0], before[1], after[1])
+
+
+def vibrated_scene(scene: Scene, vibration: Vibration, t0: float) -> Scene:
+    """The scene whose boundaries ``vibration.bodies`` vibrate as `vibration` says from time
+    `t0` (s) on (the others stay at their reference poses): the scene :func:`compact`
+    runs."""
+    amplitude = np.zeros((scene.n_boundaries, 3))
+    phase = np.zeros((scene.n_boundaries, 3))
+    for b in vibration.bodies:
+        amplitude[b, :2] = vibration.amplitude
+        phase[b, :2] = vibration.phase
+    return scene.with_motion(
+        amplitude=amplitude, frequency=vibration.frequency, phase=phase, t_start=t0,
+        t_end=t0 + vibration.duration, ramp=vibration.ramp,
+    )  # fmt: skip
 
 
 def _bed(scene: Scene, state: State) -> tuple[float, float]:
