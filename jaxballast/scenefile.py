@@ -17,6 +17,7 @@ bad value is an error naming its key and the allowed range.
     # crest_width = 0.6        # m
     # height = 0.3             # m
     # slope = 1.5              # run per unit rise of each shoulder
+    # lift = 0.1               # m: placed and settled in layers of this thickness
     # (its bed height is the crest's, its porosity that of the core under the crest)
 
     [grading]                  # jaxballast.Grading (default: 25-60 mm railway ballast)
@@ -74,6 +75,7 @@ from .scenes import (
     Vibration,
     compact,
     fill,
+    fill_in_lifts,
     fill_scene,
     prism_measure,
     prism_scene,
@@ -320,7 +322,24 @@ def run(
             continue
         ckpt = dict(on_chunk=None if partial is None else checkpoint_writer(partial, every))
         ckpt["resume"] = load_checkpoint(partial) if resume and partial.exists() else None
-        if isinstance(stage, FillStage):
+        if isinstance(stage, FillStage) and isinstance(bed, PrismSpec) and bed.lift:
+            # placed and settled lift by lift (checkpointed once the stage is done)
+            lifts = fill_in_lifts(
+                bed,
+                bed.lift,
+                scene_file.params,
+                t_max=stage.t_max,
+                settle_speed=stage.settle_speed,
+                accuracy=stage.accuracy,
+                n_saves=scene_file.n_saves,
+                progress=progress,
+            )
+            out, start = lifts[-1].run, lifts[-1].initial
+            scene, state = out.scene, out.final
+            height, porosity = measure(scene, state)
+            summary = dict(bed_height=height, porosity=porosity, lifts=len(lifts))
+            results.append(StageResult("fill", out, _headline(out, summary), start))
+        elif isinstance(stage, FillStage):
             out = fill(
                 scene, state, t_max=stage.t_max, settle_speed=stage.settle_speed,
                 n_saves=scene_file.n_saves, progress=progress, series=scene_file.n_saves > 0,

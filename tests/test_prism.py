@@ -14,6 +14,7 @@ from jaxballast.scenes import (
     prism_core,
     prism_measure,
     prism_polygon,
+    prism_scene,
 )
 
 SMALL = PrismSpec(crest_width=0.2, height=0.12, slope=1.5, seed=1)
@@ -110,3 +111,30 @@ def test_a_small_prism_fills_on_its_subgrade_from_a_scene_file():
         jb.metrics.porosity(scene, run.final)
     core = prism_core(SMALL, top=height - float(jb.metrics.mean_grain_size(scene)))
     assert float(jb.metrics.porosity(scene, run.final, region=core)) == porosity
+
+
+@pytest.mark.slow  # one compiled program per lift (three, ~30 s)
+def test_a_prism_built_in_lifts_settles_lift_by_lift():
+    """Three lifts of 5 cm: the grain count grows lift by lift to the prism's, each lift
+    settles and goes on in time from the last, the grains already settled are carried into
+    the next lift where they lay (they move less than a grain size while it lands), and the
+    finished prism stands on its subgrade."""
+    from jaxballast.scenes import fill_in_lifts
+
+    lifts = fill_in_lifts(SMALL, 0.05, accuracy="stable", t_max=3.0, n_saves=5)
+    runs = [lift.run for lift in lifts]
+    counts = [r.scene.n_grains for r in runs]
+    full, _, _ = prism_scene(SMALL)
+    assert len(runs) == 3 and counts == sorted(set(counts)) and counts[-1] == full.n_grains
+    assert all(bool(r.solution.settled) and int(r.solution.status) == 0 for r in runs)
+    d = 2 * float(np.min(full.shapes.radius[: full.n_grains]))
+    for before, after, lift in zip(runs, runs[1:], lifts[1:], strict=False):
+        assert float(lift.initial.t) == float(before.final.t) < float(after.solution.ts[0])
+        n = before.scene.n_grains  # the new grains start above the settled ones
+        assert np.min(np.asarray(lift.initial.q)[n:, 1]) > np.max(np.asarray(before.final.q)[:, 1])
+        moved = np.asarray(after.final.q)[:n, :2] - np.asarray(before.final.q)[:, :2]
+        assert np.max(np.hypot(moved[:, 0], moved[:, 1])) < d
+    q = np.asarray(runs[-1].final.q)
+    assert np.all(q[:, 1] > 0.0) and np.max(q[:, 1]) < 2 * SMALL.height
+    with pytest.raises(ValueError, match="lift must be a thickness > 0"):
+        fill_in_lifts(SMALL, 0.0)

@@ -111,6 +111,10 @@ def _doc(text):
             lambda d: d.update(prism={"crest_width": "wide"}) or d.pop("bed"),
             r"\[prism\]: PrismSpec\.crest_width must be",
         ),  # fmt: skip
+        (
+            lambda d: d.update(prism={"lift": 0.0}) or d.pop("bed"),
+            r"\[prism\]: PrismSpec\.lift must be a thickness > 0",
+        ),
     ],
 )
 def test_bad_scene_files_name_the_key(edit, match):

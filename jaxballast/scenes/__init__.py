@@ -9,7 +9,9 @@ from ._fill import fill as fill
 from ._fill import fill_scene as fill_scene
 from ._fill import place_above as place_above
 from ._fill import place_in_region as place_in_region
+from ._prism import Lift as Lift
 from ._prism import PrismSpec as PrismSpec
+from ._prism import fill_in_lifts as fill_in_lifts
 from ._prism import prism_core as prism_core
 from ._prism import prism_measure as prism_measure
 from ._prism import prism_polygon as prism_polygon
@@ -18,5 +20,5 @@ from ._prism import prism_scene as prism_scene
 __all__ = [
     "FillSpec", "fill_scene", "fill", "place_above", "place_in_region", "PrismSpec",
     "prism_polygon", "prism_core", "prism_measure", "prism_scene", "Vibration", "Compaction",
-    "compact", "vibrated_scene",
+    "compact", "vibrated_scene", "fill_in_lifts", "Lift",
 ]  # fmt: skip

@@ -13,12 +13,18 @@ import numpy as np
 
 from .. import metrics
 from .._config import Capacity, Params, PhysicsConfig
+from .._geometry import polygon_area, world_vertices
 from .._grading import Grading, generate_polygons
 from .._scene import default_capacity, make_scene
 from .._simulate import initial_state
-from ._fill import place_in_region
+from .._state import Run
+from .._timestep import DEFAULT_ACCURACY
+from ._fill import fill, place_in_region
 
-__all__ = ["PrismSpec", "prism_polygon", "prism_core", "prism_measure", "prism_scene"]
+__all__ = [
+    "PrismSpec", "prism_polygon", "prism_core", "prism_measure", "prism_scene", "fill_in_lifts",
+    "Lift",
+]  # fmt: skip
 
 # Bed area one grain takes in a loose fill, in units of its squared mean size (the same
 # figure the box fill uses to size its walls).
@@ -35,7 +41,8 @@ class PrismSpec:
     ``0.6 d_mean^2``); `grading`; `subgrade_margin` how far the subgrade reaches past each toe
     (m, >= 0; None: half the base width), where a kerb one grain size high ends it;
     `density` (kg/m^2 per m thickness); `seed`; `gap` spacing between placed grains as a
-    fraction of the largest grain size.
+    fraction of the largest grain size; `lift` the thickness of the layers a scene file's
+    fill places one after the other (m, > 0; None: one pour, :func:`fill_in_lifts`).
     """
 
     crest_width: float = 0.6
@@ -47,8 +54,12 @@ class PrismSpec:
     density: float = 2600.0
     seed: int = 0
     gap: float = 0.05
+    lift: float | None = None
 
     def __post_init__(self):
+        lift = self.lift
+        if lift is not None and not (_real(lift) and 0 < lift):
+            raise ValueError(f"PrismSpec.lift must be a thickness > 0 (m) or None; got {lift!r}")
         for name in ("crest_width", "height", "slope"):
             val = getattr(self, name)
             if not (_real(val) and val > 0):
@@ -114,6 +125,40 @@ def prism_measure(scene, state, spec: PrismSpec) -> tuple[float, float]:
     return h, float(metrics.porosity(scene, state, region=prism_core(spec, top=h - d)))
 
 
+def _grains(spec: PrismSpec):
+    """The prism's grains (body frame), their mean and largest sizes (m)."""
+    sample = generate_polygons(200, spec.grading, seed=spec.seed + 1)
+    d_mean = float(np.mean([2 * np.linalg.norm(p, axis=1).max() for p in sample]))
+    n = spec.n_grains or max(1, round(spec.area / (_AREA_PER_GRAIN * d_mean**2)))
+    polys = generate_polygons(n, spec.grading, seed=spec.seed)
+    d_max = max(2 * float(np.linalg.norm(p, axis=1).max()) for p in polys)
+    return polys, d_mean, d_max
+
+
+def _subgrade(spec: PrismSpec, d_max: float) -> list[np.ndarray]:
+    """The subgrade slab and its two kerbs (CCW polygons, m)."""
+    margin = spec.base_width / 2 if spec.subgrade_margin is None else spec.subgrade_margin
+    half = spec.base_width / 2 + margin
+    thick = max(0.5 * d_max, 0.05 * spec.base_width)
+    subgrade = np.array([[-half, -thick], [half, -thick], [half, 0.0], [-half, 0.0]])
+    kerbs = [  # one grain size high at each end, so that no grain rolls off the subgrade
+        np.array(
+            [[-half - thick, -thick], [-half, -thick], [-half, d_max], [-half - thick, d_max]]
+        ),
+        np.array([[half, -thick], [half + thick, -thick], [half + thick, d_max], [half, d_max]]),
+    ]
+    return [subgrade, *kerbs]
+
+
+def _slice(spec: PrismSpec, y0: float, y1: float) -> np.ndarray:
+    """The prism between heights ``y0 < y1`` (clamped to it; above the crest, the crest's
+    column), a convex CCW polygon."""
+    h = spec.height
+    half = lambda y: spec.crest_width / 2 + spec.slope * max(h - min(y, h), 0.0)  # noqa: E731
+    a, b = half(y0), half(y1)
+    return np.array([[-a, y0], [a, y0], [b, y1], [-b, y1]])
+
+
 def prism_scene(
     spec: PrismSpec = PrismSpec(),
     params: Params | None = None,
@@ -128,26 +173,82 @@ def prism_scene(
     box's bed region would count the empty space beside the shoulders.
 
     Returns ``(scene, state, region)`` with ``region`` the prism polygon (:func:`prism_polygon`)."""
-    sample = generate_polygons(200, spec.grading, seed=spec.seed + 1)
-    d_mean = float(np.mean([2 * np.linalg.norm(p, axis=1).max() for p in sample]))
-    n = spec.n_grains or max(1, round(spec.area / (_AREA_PER_GRAIN * d_mean**2)))
-    polys = generate_polygons(n, spec.grading, seed=spec.seed)
-    d_max = max(2 * float(np.linalg.norm(p, axis=1).max()) for p in polys)
+    polys, d_mean, d_max = _grains(spec)
     region = prism_polygon(spec)
     placed = place_in_region(polys, region, spec.gap, spec.seed)
-    margin = spec.base_width / 2 if spec.subgrade_margin is None else spec.subgrade_margin
-    half = spec.base_width / 2 + margin
-    thick = max(0.5 * d_max, 0.05 * spec.base_width)
-    subgrade = np.array([[-half, -thick], [half, -thick], [half, 0.0], [-half, 0.0]])
-    kerbs = [  # one grain size high at each end, so that no grain rolls off the subgrade
-        np.array(
-            [[-half - thick, -thick], [-half, -thick], [-half, d_max], [-half - thick, d_max]]
-        ),
-        np.array([[half, -thick], [half + thick, -thick], [half + thick, d_max], [half, d_max]]),
-    ]
-    capacity = capacity or default_capacity(n, skin=0.1 * d_mean)
+    capacity = capacity or default_capacity(len(polys), skin=0.1 * d_mean)
     scene, q0 = make_scene(
-        placed, [subgrade, *kerbs], density=spec.density, params=params, config=config,
+        placed, _subgrade(spec, d_max), density=spec.density, params=params, config=config,
         capacity=capacity,
     )  # fmt: skip
     return scene, initial_state(scene, q0), region
+
+
+@dataclasses.dataclass(frozen=True)
+class Lift:
+    """One lift of :func:`fill_in_lifts`: the state it started from (the grains below at
+    rest, the new ones placed above them) and its run."""
+
+    initial: object
+    run: Run
+
+
+def fill_in_lifts(
+    spec: PrismSpec,
+    lift: float,
+    params: Params | None = None,
+    config: PhysicsConfig | None = None,
+    t_max: float = 3.0,
+    settle_speed: float = 0.01,
+    accuracy: float | str = DEFAULT_ACCURACY,
+    n_saves: int = 0,
+    progress: bool = False,
+) -> list[Lift]:
+    """Build the prism in lifts, as track builders place ballast: the grains of the slice
+    ``[k lift, (k + 1) lift]`` of the prism (their share of its area) are placed in rows in
+    that slice, above the grains already settled, and dropped until they settle (or
+    `t_max` s of model time each, continuing from the last lift's end) before the next
+    lift. Each lift is a scene of its own (its program compiles
+    once; the friction history of the grains below starts afresh, their velocities at zero,
+    as after a pause). ``lift`` is the thickness (m, > 0).
+
+    Returns the :class:`Lift` s in order (each lift's start state and run); the last run's
+    scene and final state are the finished prism's."""
+    if not (_real(lift) and lift > 0):
+        raise ValueError(f"fill_in_lifts: lift must be a thickness > 0 (m); got {lift!r}")
+    polys, d_mean, d_max = _grains(spec)
+    n_lifts = max(1, math.ceil(spec.height / lift - 1e-9))
+    tops = [min(spec.height, (k + 1) * lift) for k in range(n_lifts)]
+    areas = np.array([polygon_area(_slice(spec, k * lift, top)) for k, top in enumerate(tops)])
+    counts = np.diff(np.round(np.cumsum(areas) / areas.sum() * len(polys)).astype(int),
+                     prepend=0)  # fmt: skip
+    runs, settled, start, t = [], [], 0, 0.0
+    for k, count in enumerate(counts):
+        new = polys[start : start + count]
+        start += count
+        if not new:
+            continue
+        floor = max([float(p[:, 1].max()) for p in settled], default=0.0)
+        y0 = max(k * lift, floor)
+        region = _slice(spec, y0, max(tops[k], y0 + d_max))
+        placed = settled + place_in_region(new, region, spec.gap, spec.seed + k)
+        capacity = default_capacity(len(placed), skin=0.1 * d_mean)
+        scene, q0 = make_scene(
+            placed, _subgrade(spec, d_max), density=spec.density, params=params,
+            config=config, capacity=capacity, allow_overlap=True,
+        )  # fmt: skip
+        start_state = initial_state(scene, q0, t=t)
+        run = fill(scene, start_state, t_max=t_max, settle_speed=settle_speed,
+                   accuracy=accuracy, n_saves=n_saves, series=n_saves > 0,
+                   progress=progress)  # fmt: skip
+        runs.append(Lift(start_state, run))
+        t = float(run.final.t)  # the next lift goes on from here in time
+        verts = np.asarray(world_vertices(run.scene.shapes, _poses(run)))
+        vmask = np.asarray(run.scene.shapes.vmask)
+        settled = [verts[i][vmask[i]] for i in range(run.scene.n_grains)]
+    return runs
+
+
+def _poses(run):
+    q = np.asarray(run.final.q)
+    return np.concatenate([q, np.asarray(run.scene.motion.pose0)])
