@@ -255,13 +255,15 @@ def run_scene(args: argparse.Namespace) -> int:
     if problem:
         return _refuse(problem, "run")
     try:
-        scenefile.check_checkpoints(checkpoints, sf, args.resume)
+        identity = {"precision": "float32" if args.float32 else "float64"}
+        scenefile.check_checkpoints(checkpoints, sf, args.resume, identity)
     except scenefile.SceneFileError as err:
         return _refuse(f"{err} (nothing was run)", "run")
     with jax.enable_x64(not args.float32):
         try:
             results = scenefile.run(sf, progress=args.progress, checkpoints=checkpoints,
-                                    every=every, resume=args.resume)  # fmt: skip
+                                    every=every, resume=args.resume,
+                                    identity=identity)  # fmt: skip
         except KeyboardInterrupt:
             print(f"jaxballast run: interrupted; resume with --resume (checkpoints in "
                   f"{checkpoints})", file=sys.stderr)  # fmt: skip

@@ -279,13 +279,15 @@ def run(
     checkpoints=None,
     every: float | None = None,
     resume: bool = False,
+    identity: dict | None = None,
 ) -> list[StageResult]:
     """Run the stages of `scene_file` in order, each from the state the last left.
 
     With a `checkpoints` folder, each stage's run writes a checkpoint there once model time
     has advanced by `every` s (None: after every chunk) and on Ctrl-C
     (``stage-K.partial.npz``), and each finished stage its result (``stage-K.done.npz``),
-    beside the scene file's contents (``scene.json``). With `resume`, finished stages are
+    beside the scene file's contents and `identity` (what else decides the results, e.g.
+    the precision; ``scene.json``). With `resume`, finished stages are
     read back and the unfinished one continues from its checkpoint: the results are bit for
     bit those of an uninterrupted run. The folder must then hold this scene file's
     checkpoints (an error otherwise); without `resume` it must not hold any."""
@@ -294,9 +296,9 @@ def run(
 
     folder = None if checkpoints is None else Path(checkpoints)
     if folder is not None:
-        check_checkpoints(folder, scene_file, resume)
+        check_checkpoints(folder, scene_file, resume, identity)
         folder.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(scene_file.source, sort_keys=True).encode()
+        text = json.dumps(_identity(scene_file, identity), sort_keys=True).encode()
         if not (folder / "scene.json").exists():
             atomic_write(folder / "scene.json", lambda f: f.write(text))
 
@@ -369,7 +371,13 @@ def run(
     return results
 
 
-def check_checkpoints(folder: Path, scene_file: SceneFile, resume: bool):
+def _identity(scene_file: SceneFile, identity: dict | None) -> dict:
+    return json.loads(json.dumps({"scene": scene_file.source, "run": identity or {}}))
+
+
+def check_checkpoints(
+    folder: Path, scene_file: SceneFile, resume: bool, identity: dict | None = None
+):
     """The checkpoint folder suits the run: with `resume`, it holds this scene file's; without,
     it holds none (an unfinished run's checkpoints are never overwritten)."""
     saved = folder / "scene.json"
@@ -382,8 +390,14 @@ def check_checkpoints(folder: Path, scene_file: SceneFile, resume: bool):
         return
     if not saved.exists():
         raise SceneFileError(f"{folder}: no checkpoints to resume from")
-    if json.loads(saved.read_text()) != json.loads(json.dumps(scene_file.source)):
+    held = json.loads(saved.read_text())
+    if held.get("scene") != _identity(scene_file, identity)["scene"]:
         raise SceneFileError(f"{folder} holds the checkpoints of another scene file")
+    if held.get("run") != _identity(scene_file, identity)["run"]:
+        raise SceneFileError(
+            f"{folder} holds the checkpoints of a run with other settings ({held.get('run')}; "
+            f"this one: {identity or {}})"
+        )
 
 
 def _headline(out, summary: dict) -> dict:

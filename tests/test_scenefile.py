@@ -222,6 +222,8 @@ def test_an_interrupted_run_resumes_from_its_checkpoints_bit_for_bit(tmp_path, m
     other["bed"]["seed"] = 2
     with pytest.raises(SceneFileError, match="another scene file"):
         scenefile.run(scenefile.parse(other), checkpoints=folder, resume=True)
+    with pytest.raises(SceneFileError, match="a run with other settings"):
+        scenefile.run(sf, checkpoints=folder, resume=True, identity={"precision": "float32"})
     assert _io.load_checkpoint(folder / "stage-2.partial.npz").done == 2000
     resumed = scenefile.run(sf, checkpoints=folder, resume=True)
     assert [r.metrics for r in resumed] == [r.metrics for r in full]
