@@ -192,6 +192,7 @@ def solve(
     adjoint: diffrax.AbstractAdjoint | None = None,
     progress: bool = False,
     allow_unstable: bool = False,
+    porosity_grid: tuple[int, int] | None = None,
 ) -> Solution:
     """Integrate ``duration`` seconds from ``state``. Pure and jit-compiled: ``jax.vmap``
     it over batches of scenes and states, differentiate it with ``jax.grad`` (checkpointed
@@ -215,6 +216,9 @@ def solve(
       boundary reactions, contact count, largest and mean force, coordination) in
       ``solution.series``. The contact quantities are those of the forces the step saved
       at evaluated (the explicit scheme evaluates them at the start of its step).
+    - `porosity_grid` (static): ``(ny, nx)`` windows: with `series` and a container, also
+      save ``local_porosity`` ``(n_saves, ny, nx)``, the porosity of each window of the bed
+      region at that time (row 0 at the bottom; NaN while the bed is lower than a grain).
     - `settle`: stop once the kinetic energy is below :attr:`Settle.kinetic_energy`, at
       least :attr:`Settle.min_time` after ``t0``.
     - `stepsize_controller`: default ``diffrax.ConstantStepSize()`` for the grain solvers.
@@ -232,7 +236,7 @@ def solve(
     """
     run = _prepare(
         scene, state, duration, dt, solver, n_saves, series, stepsize_controller, dt0,
-        allow_unstable,
+        allow_unstable, porosity_grid,
     )  # fmt: skip
     steps = _max_steps(max_steps, run.duration, run.dt, run.adaptive)
     dtype = jnp.asarray(state.q).dtype
@@ -244,7 +248,7 @@ def solve(
         ts = save_times(state.t, step, jnp.maximum(jnp.round(duration / step), 1.0), n_saves)
     return _solve(
         scene, state, duration, step, run.first_step(dtype), ts, solver=run.solver,
-        n_saves=n_saves, series=series, n_columns=run.n_columns, settle=settle,
+        n_saves=n_saves, series=series, n_columns=run.n_columns, grid=run.grid, settle=settle,
         controller=run.controller, max_steps=steps, adjoint=adjoint, progress=progress,
         adaptive=run.adaptive, t_origin=jnp.asarray(state.t, dtype),
     )  # fmt: skip
@@ -264,13 +268,24 @@ class _Prepared:
     adaptive: bool
     dt0: object
     n_columns: int | None
+    grid: tuple[int, int] | None
 
     def first_step(self, dtype):
         return None if self.dt0 is None else jnp.asarray(self.dt0, dtype)
 
 
 def _prepare(
-    scene, state, duration, dt, solver, n_saves, series, controller, dt0, allow_unstable
+    scene,
+    state,
+    duration,
+    dt,
+    solver,
+    n_saves,
+    series,
+    controller,
+    dt0,
+    allow_unstable,
+    porosity_grid=None,
 ) -> _Prepared:
     """The checks and defaults :func:`solve` and :func:`simulate` share (concrete values
     are checked; traced ones pass)."""
@@ -292,8 +307,25 @@ def _prepare(
     n_columns = None
     if series and getattr(scene, "container", None) is not None:
         n_columns = _m.bed_columns(scene)
+    grid = _check_grid(porosity_grid)
+    if grid is not None and n_columns is None:
+        raise ValueError(
+            "porosity_grid needs series=True and a scene with a container (the maps cover "
+            "its bed region)"
+        )
     first = dt if isinstance(dt0, str) else dt0
-    return _Prepared(solver, dt, d, h, controller, adaptive, first, n_columns)
+    return _Prepared(solver, dt, d, h, controller, adaptive, first, n_columns, grid)
+
+
+def _check_grid(grid):
+    """`porosity_grid` as ``(ny, nx)`` of ints >= 1, or None."""
+    if grid is None:
+        return None
+    ok = isinstance(grid, (tuple, list)) and len(grid) == 2
+    ok = ok and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in grid)
+    if not ok:
+        raise ValueError(f"porosity_grid must be (ny, nx), integers >= 1, or None; got {grid!r}")
+    return (int(grid[0]), int(grid[1]))
 
 
 def save_times(t0, dt, n, n_saves: int):
@@ -321,7 +353,7 @@ def _start(solver, scene, state, dt):
 @eqx.filter_jit
 def _solve(
     scene, state, duration, dt, dt0, save_ts, *, solver, n_saves, series, n_columns, settle,
-    controller, max_steps, adjoint, progress, adaptive, t_origin,
+    controller, max_steps, adjoint, progress, adaptive, t_origin, grid=None,
 ):  # fmt: skip
     grain = isinstance(solver, GrainSolver)
     t0 = state.t
@@ -331,7 +363,7 @@ def _solve(
         save_ts = jnp.clip(save_ts, t0, t1)
     obs0 = _zero_obs(scene, state.q.dtype) if (series and grain) else None
     y0 = Kin(state.q, state.v, encode_status(0).astype(state.q.dtype), obs0)
-    fn = _series_fn(scene, n_columns, fresh=not grain)
+    fn = _series_fn(scene, n_columns, fresh=not grain, grid=grid)
     subs = [diffrax.SubSaveAt(t1=True)]
     if n_saves:
         subs.append(diffrax.SubSaveAt(ts=save_ts))
@@ -384,10 +416,10 @@ def fresh_observation(scene: Scene, t, q, v) -> Observed:
     return observe(scene, cf, reactions)
 
 
-def _series_fn(scene: Scene, n_columns, fresh: bool):
+def _series_fn(scene: Scene, n_columns, fresh: bool, grid=None):
     def fn(t, y: Kin, args):
         obs = fresh_observation(scene, t, y.q, y.v) if fresh else y.obs
-        return _m.snapshot_series(scene, t, y.q, y.v, obs, n_columns)
+        return _m.snapshot_series(scene, t, y.q, y.v, obs, n_columns, grid)
 
     return fn
 
@@ -602,6 +634,7 @@ def simulate(
     chunk_steps: int | None = None,
     on_chunk=None,
     resume: Checkpoint | None = None,
+    porosity_grid: tuple[int, int] | None = None,
 ) -> Run:
     """Run ``duration`` seconds in steps of ``dt`` (default :func:`stable_step`) and check
     the result: :func:`solve` with the same arguments, run in chunks of `chunk_steps` steps
@@ -631,7 +664,7 @@ def simulate(
     """
     run = _prepare(
         scene, state, duration, dt, solver, n_saves, series, stepsize_controller, dt0,
-        allow_unstable,
+        allow_unstable, porosity_grid,
     )  # fmt: skip
     d, h = run.duration, run.dt
     if d is None or h is None:
@@ -669,7 +702,8 @@ def simulate(
                     scene, st, jnp.asarray(n * h, dtype), jnp.asarray(h, dtype),
                     run.first_step(dtype), None if ts is None else jnp.asarray(ts, dtype),
                     solver=run.solver, n_saves=n_saves, series=series,
-                    n_columns=run.n_columns, settle=settle, controller=run.controller,
+                    n_columns=run.n_columns, grid=run.grid, settle=settle,
+                    controller=run.controller,
                     max_steps=steps, adjoint=None, progress=False, adaptive=run.adaptive,
                     t_origin=jnp.asarray(t0, dtype),
                 )  # fmt: skip

@@ -251,6 +251,7 @@ def run_scene(args: argparse.Namespace) -> int:
     names = RUN_OUTPUTS + (("animation.gif",) if args.animate else ())
     names += ("final.vtu",) if args.vtk else ()
     names += () if isinstance(sf.bed, PrismSpec) else ("porosity_map.png",)  # a box's bed
+    names += ("local_porosity.npz",) if sf.porosity_grid and sf.n_saves else ()
     problem = _check_out(args.out, args.overwrite, names)
     if problem:
         return _refuse(problem, "run")
@@ -285,7 +286,12 @@ def run_scene(args: argparse.Namespace) -> int:
 
             text = json.dumps(_json_safe(doc), indent=2).encode()
             atomic_write(folder / "metrics.json", lambda f: f.write(text), False)
-            save_series(folder / "series.csv", series)
+            flat = {k: v for k, v in series.items() if np.ndim(v) == 1}
+            save_series(folder / "series.csv", flat)
+            if "local_porosity.npz" in names:  # (T, ny, nx) maps beside t and stage
+                maps = dict(t=series["t"], stage=series["stage"],
+                            local_porosity=series["local_porosity"])  # fmt: skip
+                atomic_write(folder / "local_porosity.npz", lambda f: np.savez(f, **maps), False)
             save(folder / "state.npz", last.scene, last.final, overwrite=False)
             title = f"after stage {len(results)} ({results[-1].kind})"
             bed = _bed_figure(last.scene, last.final, "force", title)
@@ -518,8 +524,9 @@ def _series(run, initial) -> dict[str, np.ndarray]:
     scene, sol = run.scene, run.solution
     keep = np.isfinite(np.asarray(sol.ts))
     columns = metrics.bed_columns(scene) if scene.container is not None else None
+    grid = sol.series["local_porosity"].shape[1:] if "local_porosity" in sol.series else None
     first = metrics.snapshot_series(
-        scene, initial.t, initial.q, initial.v, metrics.observed(scene, initial), columns
+        scene, initial.t, initial.q, initial.v, metrics.observed(scene, initial), columns, grid
     )
     out = {"t": np.concatenate([[float(initial.t)], np.asarray(sol.ts)[keep]])}
     for key, values in sol.series.items():

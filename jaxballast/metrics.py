@@ -239,6 +239,7 @@ UNITS = {
     "t": "s", "kinetic_energy": "J/m", "cog_height": "m", "mean_speed": "m/s",
     "max_speed": "m/s", "bed_height": "m", "porosity": "-", "contacts": "-",
     "max_force": "N/m", "mean_force": "N/m", "coordination": "-", "stage": "-",
+    "local_porosity": "-",
 }  # fmt: skip
 
 
@@ -254,11 +255,15 @@ def unit_of(name: str) -> str:
     raise KeyError(f"no unit known for the series {name!r} (known: {', '.join(sorted(UNITS))})")
 
 
-def snapshot_series(scene, t, q, v, obs: Observed | None, n_columns: int | None):
+def snapshot_series(
+    scene, t, q, v, obs: Observed | None, n_columns: int | None, grid: tuple | None = None
+):
     """The metrics saved at one time of a solve (a dict of arrays): ``kinetic_energy``,
     ``cog_height``, ``mean_speed``, ``max_speed``; with a container also ``bed_height`` and
-    ``porosity`` (of the bed region); with contact observations ``reactions`` ``(B, 3)``,
-    ``contacts``, ``max_force``, ``mean_force`` and ``coordination``."""
+    ``porosity`` (of the bed region), and with a `grid` ``(ny, nx)`` the
+    ``local_porosity`` ``(ny, nx)`` of its windows (NaN for an empty bed region); with
+    contact observations ``reactions`` ``(B, 3)``, ``contacts``, ``max_force``,
+    ``mean_force`` and ``coordination``."""
     state = State(t, q, v, None)
     mean, top = speeds(scene, state)
     out = {
@@ -272,6 +277,11 @@ def snapshot_series(scene, t, q, v, obs: Observed | None, n_columns: int | None)
         region = _bed_region(scene, q_all, n_columns)
         out["bed_height"] = region[3] + mean_grain_size(scene)
         out["porosity"] = _porosity_in(scene, q_all, region)
+        if grid is not None:
+            empty = region[3] <= region[1]
+            safe = jnp.where(empty, region.at[3].set(region[1] + 1.0), region)
+            local = m.local_porosity(scene.shapes, q_all, safe, grid[1], grid[0])
+            out["local_porosity"] = jnp.where(empty, jnp.nan, local)
     if obs is not None:
         out.update(
             reactions=obs.reactions, contacts=obs.contacts, max_force=obs.max_force,

@@ -47,6 +47,7 @@ bad value is an error naming its key and the allowed range.
 
     [output]
     n_saves = 50
+    # porosity_grid = [4, 8]   # [ny, nx]: local porosity maps at every save (a box bed)
 
 :func:`load` reads a file, :func:`parse` a dict (as ``tomllib`` gives it); :func:`run`
 runs the stages in order, each from the state the last one left.
@@ -91,7 +92,7 @@ _BED = {f.name for f in dataclasses.fields(FillSpec)} - {"grading"}
 _PRISM = {f.name for f in dataclasses.fields(PrismSpec)} - {"grading"}
 _GRADING = {f.name for f in dataclasses.fields(Grading)}
 _CONTACT = {"k_c", "beta", "friction", "kappa_t", "v_eps", "g"}
-_OUTPUT = {"n_saves"}
+_OUTPUT = {"n_saves", "porosity_grid"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +128,7 @@ class SceneFile:
     stages: tuple[FillStage | CompactStage, ...]
     n_saves: int
     source: dict
+    porosity_grid: tuple[int, int] | None = None
 
 
 class SceneFileError(ValueError):
@@ -173,13 +175,24 @@ def parse(doc: dict, where: str = "scene") -> SceneFile:
     n_saves = output.get("n_saves", 50)
     if not (isinstance(n_saves, int) and not isinstance(n_saves, bool) and n_saves >= 0):
         raise SceneFileError(f"{where}: [output] n_saves must be an integer >= 0; got {n_saves!r}")
+    grid = output.get("porosity_grid")
+    if grid is not None:
+        ok = isinstance(grid, list) and len(grid) == 2
+        ok = ok and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in grid)
+        if not ok:
+            raise SceneFileError(
+                f"{where}: [output] porosity_grid must be [ny, nx], integers >= 1; got {grid!r}"
+            )
+        if prism is not None:
+            raise SceneFileError(f"{where}: [output] porosity_grid needs a box [bed]")
+        grid = (grid[0], grid[1])
     stages = doc.get("stage", [{"kind": "fill"}])
     if not isinstance(stages, list) or not stages:
         raise SceneFileError(f"{where}: [[stage]] must be a list of stage tables")
     built = tuple(_stage(s, f"{where}: [[stage]] {i + 1}") for i, s in enumerate(stages))
     if not isinstance(built[0], FillStage) or any(isinstance(s, FillStage) for s in built[1:]):
         raise SceneFileError(f"{where}: the first stage, and only the first, must be a fill")
-    return SceneFile(spec, params, built, n_saves, doc)
+    return SceneFile(spec, params, built, n_saves, doc, grid)
 
 
 def _known(table: dict, keys: set, where: str):
@@ -345,7 +358,7 @@ def run(
             out = fill(
                 scene, state, t_max=stage.t_max, settle_speed=stage.settle_speed,
                 n_saves=scene_file.n_saves, progress=progress, series=scene_file.n_saves > 0,
-                accuracy=stage.accuracy, **ckpt,
+                accuracy=stage.accuracy, porosity_grid=scene_file.porosity_grid, **ckpt,
             )  # fmt: skip
             scene, state = out.scene, out.final
             height, porosity = measure(scene, state)
@@ -355,7 +368,7 @@ def run(
             comp = compact(
                 scene, state, stage.vibration, rest=stage.rest, settle_speed=stage.settle_speed,
                 accuracy=stage.accuracy, n_saves=scene_file.n_saves, progress=progress,
-                measure=measure, **ckpt,
+                measure=measure, porosity_grid=scene_file.porosity_grid, **ckpt,
             )  # fmt: skip
             out = comp.run
             scene, state = out.scene, out.final  # the next compaction sets its own motion

@@ -260,3 +260,11 @@ def test_a_run_killed_with_sigkill_resumes_to_the_same_result(tmp_path):
     ckpt = jb.load_checkpoint(path)
     assert 0 < ckpt.done < 500
     _same_run(jb.simulate(scene, state, 0.05, DT, **CHECKED, resume=ckpt), full)
+
+
+def test_porosity_grid_is_checked_before_any_work():
+    scene, state = drop()  # no container
+    with pytest.raises(ValueError, match="porosity_grid needs series=True and a scene"):
+        jb.solve(scene, state, 0.01, DT, n_saves=5, series=True, porosity_grid=(2, 3))
+    with pytest.raises(ValueError, match=r"porosity_grid must be \(ny, nx\)"):
+        jb.simulate(scene, state, 0.01, DT, n_saves=5, series=True, porosity_grid=(0, 3))

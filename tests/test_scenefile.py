@@ -41,6 +41,7 @@ accuracy = "stable"
 
 [output]
 n_saves = 5
+porosity_grid = [2, 3]
 """
 
 
@@ -98,6 +99,7 @@ def _doc(text):
             lambda d: d["stage"][1].update(cycles=-1) or d["stage"][1].pop("duration"),
             r"cycles must be a number > 0",
         ),  # fmt: skip
+        (lambda d: d["output"].update(porosity_grid=[0, 3]), r"porosity_grid must be \[ny, nx\]"),
         (lambda d: d.update(prism={"height": 0.2}), r"\[bed\] \(a box\) and \[prism\] are"),
         (
             lambda d: d.update(prism={"shoulder": 1.5}) or d.pop("bed"),
@@ -166,6 +168,12 @@ def test_run_command_runs_the_stages_and_records_the_scene(tmp_path, capsys):
     for name in ("final.png", "series.png", "porosity_map.png"):  # pictures of the result
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     assert (out / "animation.gif").read_bytes()[:6] == b"GIF89a"
+    with np.load(out / "local_porosity.npz") as maps:  # (T, ny, nx), windows of equal area
+        lp, t = maps["local_porosity"], maps["t"]
+        assert lp.shape == (len(series["t"]), 2, 3) and np.array_equal(t, series["t"])
+        full = np.isfinite(series["porosity"])
+        np.testing.assert_allclose(np.mean(lp[full], axis=(1, 2)), series["porosity"][full],
+                                   rtol=1e-9)  # fmt: skip
     assert b"VTKFile" in (out / "final.vtu").read_bytes()[:200]
     assert not (tmp_path / "result.checkpoints").exists()  # spent once the outputs are written
     # resuming needs checkpoints; a checkpoint interval is a time > 0

@@ -103,6 +103,7 @@ def compact(
     measure=None,
     on_chunk=None,
     resume=None,
+    porosity_grid=None,
 ) -> Compaction:
     """Vibrate the boundary bodies ``vibration.bodies`` of a bed from ``state`` (a settled
     one, e.g. from :func:`~jaxballast.scenes.fill`), then let it rest until it settles (the
@@ -114,7 +115,8 @@ def compact(
     the library's bed region, which needs a container (a prism passes
     :func:`~jaxballast.scenes.prism_measure`).
 
-    `on_chunk` and `resume` are :func:`jaxballast.simulate`'s (checkpoints of the run).
+    `on_chunk`, `resume` and `porosity_grid` are :func:`jaxballast.simulate`'s
+    (checkpoints of the run; local porosity maps in the series).
 
     ``dt`` defaults to the step for `accuracy` (:func:`jaxballast.accurate_step`). Raises
     ``ValueError`` naming the argument for a bad one, before any work."""
@@ -142,6 +144,7 @@ def compact(
     run = simulate(
         shaken, state, vibration.duration + rest, dt, n_saves=n_saves, series=n_saves > 0,
         settle=settle, progress=progress, on_chunk=on_chunk, resume=resume,
+        porosity_grid=porosity_grid if n_saves > 0 else None,
     )  # fmt: skip
     before, after = measure(scene, state), measure(run.scene, run.final)
     return Compaction(run, before[0], after[0], before[1], after[1])

@@ -172,6 +172,7 @@ def fill(
     accuracy: float | str = DEFAULT_ACCURACY,
     on_chunk=None,
     resume=None,
+    porosity_grid=None,
 ) -> Run:
     """Drop the grains under gravity until they settle or ``t_max`` (s).
 
@@ -180,11 +181,13 @@ def fill(
     `accuracy` (relative error of an impact's restitution and energy; ``"stable"``: the
     stable step, :func:`~jaxballast.stable_step`, fastest and least accurate). With
     `series`, the metric series of :func:`jaxballast.solve` are saved at the ``n_saves``
-    times. `on_chunk` and `resume` are :func:`jaxballast.simulate`'s (checkpoints)."""
+    times. `on_chunk`, `resume` and `porosity_grid` are :func:`jaxballast.simulate`'s
+    (checkpoints; local porosity maps in the series)."""
     dt = step_for(scene, accuracy) if dt is None else dt
     mass = float(np.asarray(scene.shapes.mass[: scene.n_grains]).sum())
     settle = Settle(kinetic_energy=0.5 * mass * settle_speed**2, min_time=0.1)
     return simulate(
         scene, state, t_max, dt, n_saves=n_saves, settle=settle, progress=progress,
         series=series and n_saves > 0, on_chunk=on_chunk, resume=resume,
+        porosity_grid=porosity_grid if series and n_saves > 0 else None,
     )  # fmt: skip
