@@ -59,18 +59,12 @@ from ._state import Solution as Solution
 from ._state import State as State
 from ._state import Status as Status
 from ._timestep import accurate_step as accurate_step
+from ._version import __version__ as __version__
 from .integrators import GrainSolver as GrainSolver
 from .integrators import Park as Park
 from .integrators import ParkState as ParkState
 from .integrators import SemiImplicitEuler as SemiImplicitEuler
 from .integrators import park_state as park_state
-
-try:  # the installed distribution's version
-    from importlib.metadata import version as _version
-
-    __version__ = _version("jaxballast")
-except ImportError:  # importlib.metadata.PackageNotFoundError: not installed
-    __version__ = "0+unknown"
 
 __all__ = [
     "Capacity", "ContactForces", "ContactList", "ContactState", "Flags", "GrainSolver",

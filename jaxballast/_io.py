@@ -53,6 +53,7 @@ from ._geometry import world_vertices
 from ._scene import Scene
 from ._simulate import Checkpoint
 from ._state import State
+from ._version import __version__
 
 __all__ = [
     "save", "load", "save_series", "load_series", "save_vtk", "save_checkpoint",
@@ -239,8 +240,6 @@ def _header(scene: Scene, state: State, tree, series_names, arrays, names) -> di
 
 
 def _package_version() -> str:
-    from . import __version__
-
     return __version__
 
 
@@ -582,18 +581,18 @@ def save_vtk(path, scene: Scene, state: State, overwrite: bool = False) -> Path:
     existing file is refused unless `overwrite`. **Returns:** the path written."""
     import meshio
 
-    from . import metrics
+    from .metrics import bodies, contact_force_per_grain, force_chains
 
     path = Path(path)
     if path.suffix.lower() != ".vtu":
         raise ValueError(f"save_vtk: path must end in .vtu; got {path.name!r}")
     _refuse_existing(path, overwrite)
-    q_all, v_all = (np.asarray(a) for a in metrics.bodies(scene, state))
+    q_all, v_all = (np.asarray(a) for a in bodies(scene, state))
     shapes = scene.shapes
     verts = np.asarray(world_vertices(shapes, jnp.asarray(q_all)))
     vmask, n_bodies = np.asarray(shapes.vmask), scene.n_bodies
-    per_body = np.asarray(metrics.contact_force_per_grain(scene, state))
-    chains = metrics.force_chains(scene, state, grains_only=False)
+    per_body = np.asarray(contact_force_per_grain(scene, state))
+    chains = force_chains(scene, state, grains_only=False)
     keep = np.asarray(chains.mask, bool)
     start, end = np.asarray(chains.start)[keep], np.asarray(chains.end)[keep]
     points, blocks, offset = [], {}, 0
