@@ -17,6 +17,8 @@ from ._config import Params as Params
 from ._config import PhysicsConfig as PhysicsConfig
 from ._contacts import ContactState as ContactState
 from ._contacts import Flags as Flags
+from ._ensemble import Ensemble as Ensemble
+from ._ensemble import ensemble as ensemble
 from ._forces import ContactForces as ContactForces
 from ._forces import ContactList as ContactList
 from ._geometry import Shapes as Shapes
@@ -75,6 +77,7 @@ __all__ = [
     "generate_polygons", "initial_state", "load", "load_series", "make_scene",
     "mass_properties", "metrics", "pack_shapes", "park_solve", "park_state",
     "reference_simulate", "reference_solve", "save", "save_series", "save_vtk", "save_checkpoint",
+    "ensemble", "Ensemble",
     "load_checkpoint", "checkpoint_writer", "Checkpoint", "sieve_size",
     "simulate", "solve", "stable_step", "accurate_step", "validate_polygon", "world_vertices",
 ]  # fmt: skip

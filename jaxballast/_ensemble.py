@@ -1,0 +1,208 @@
+"""Ensembles: many beds (seeds, gradings, parameters) run as one batched program.
+
+The members are stacked into one scene and one state with a leading batch axis and
+:func:`~jaxballast.solve` is ``jax.vmap``-ped over them inside one ``jax.jit``; with several
+devices the batch axis is sharded over them (``jax.sharding``), so each device runs its share
+of the members. Members must have the same bodies (grain and boundary counts) and the same
+static configuration; their vertex capacities are padded to the largest and their buffers
+sized to the largest each member needs (a member whose buffers overflow grows every member's
+and the whole batch is run again, from the start, outside jit).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._config import Capacity
+from ._geometry import Shapes
+from ._scene import Scene
+from ._simulate import initial_state, solve, stable_step
+from ._state import HARD, Settle, SimulationError, Solution, State, Status
+
+__all__ = ["Ensemble", "ensemble"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Ensemble:
+    """What :func:`ensemble` returns: the batched `scene` (leading axis B, buffers as grown),
+    the batched :class:`~jaxballast.Solution` (every array with a leading axis B), the step
+    `dt` (s) and the number of `retries` after buffer overflow."""
+
+    scene: Scene
+    solution: Solution
+    dt: float
+    retries: int
+
+    def member(self, i: int) -> Solution:
+        """The solution of member `i`."""
+        return jax.tree_util.tree_map(lambda a: a[i], self.solution)
+
+
+def ensemble(
+    scenes: Sequence[Scene],
+    states: Sequence[State],
+    duration: float,
+    dt: float | None = None,
+    *,
+    n_saves: int = 0,
+    series: bool = False,
+    settle: Settle | None = None,
+    max_retries: int = 4,
+    devices: Sequence | None = None,
+) -> Ensemble:
+    """Run `duration` s of every member ``(scenes[i], states[i])`` as one batched program.
+
+    - `dt` (s): one step for all; default the smallest :func:`~jaxballast.stable_step` of
+      the members.
+    - `n_saves`, `series`, `settle`: as for :func:`~jaxballast.solve` (a settled member
+      stops on its own; the batch runs until the last one does).
+    - `devices`: shard the batch over these devices (default: all local devices when there
+      are several and they divide the batch; one device otherwise).
+
+    Members must share their bodies and static configuration (an error names what differs).
+    States whose scene had to be padded or resized start from their poses and velocities
+    with a fresh contact history. A non-finite member or one that fails the solver raises
+    :class:`~jaxballast.SimulationError` naming the member.
+    """
+    scenes, states = list(scenes), list(states)
+    if not scenes or len(scenes) != len(states):
+        raise ValueError(f"ensemble: give as many states as scenes (>= 1); got {len(scenes)} "
+                         f"scenes and {len(states)} states")  # fmt: skip
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"ensemble: duration must be a time > 0 (s); got {duration!r}")
+    _check_alike(scenes)
+    dt = float(min(float(stable_step(s)) for s in scenes)) if dt is None else float(dt)
+    capacity = _largest([s.capacity for s in scenes])
+    width = max(s.shapes.max_vertices for s in scenes)
+    retries = 0
+    while True:
+        members = [_fit(s, st, width, capacity) for s, st in zip(scenes, states, strict=True)]
+        scene_b = _stack([m[0] for m in members])
+        state_b = _stack([m[1] for m in members])
+        scene_b, state_b = _place(scene_b, state_b, len(members), devices)
+        sol = _batched(scene_b, state_b, duration, dt, n_saves, series, settle)
+        status = np.asarray(sol.status)
+        if np.any(status & Status.OVERFLOW):
+            if retries >= max_retries:
+                raise SimulationError(f"ensemble: buffers still overflow after {retries} retries")
+            flags = sol.final.contacts.flags
+            capacity = capacity.grown(
+                pairs_needed=int(np.max(flags.pairs_needed)),
+                cell_needed=int(np.max(flags.cell_needed)),
+                contacts_needed=int(np.max(flags.contacts_needed)),
+                candidates_needed=int(np.max(flags.candidates_needed)),
+            )
+            retries += 1
+            continue
+        bad = np.flatnonzero(status & (HARD | Status.SOLVER | Status.STEPS))
+        if bad.size:
+            i = int(bad[0])
+            raise SimulationError(
+                f"ensemble: member {i} failed ({Status.of(status[i]).describe()}) before "
+                f"t = {float(sol.final.t[i]):.6g} s"
+            )
+        return Ensemble(scene_b, sol, dt, retries)
+
+
+@eqx.filter_jit
+def _run_all(scene_b, state_b, duration, dt, n_saves, series, settle, max_steps):
+    def run(sc, st):
+        return solve(sc, st, duration, dt, n_saves=n_saves, series=series, settle=settle,
+                     max_steps=max_steps)  # fmt: skip
+
+    return jax.vmap(run)(scene_b, state_b)
+
+
+def _batched(scene_b, state_b, duration, dt, n_saves, series, settle) -> Solution:
+    dtype = state_b.q.dtype
+    steps = max(1, round(duration / dt)) + 1
+    max_steps = 2 ** math.ceil(math.log2(steps))  # powers of two: a new duration reuses it
+    return _run_all(scene_b, state_b, jnp.asarray(duration, dtype), jnp.asarray(dt, dtype),
+                    n_saves, series, settle, max_steps)  # fmt: skip
+
+
+def _check_alike(scenes: Sequence[Scene]):
+    first = scenes[0]
+    for i, s in enumerate(scenes[1:], start=1):
+        for name in ("n_grains", "n_boundaries"):
+            if getattr(s, name) != getattr(first, name):
+                raise ValueError(f"ensemble: member {i} has {name} = {getattr(s, name)}, "
+                                 f"member 0 {getattr(first, name)}; members must share their "
+                                 "bodies")  # fmt: skip
+        for name in ("config", "container"):  # static: they decide the program
+            if getattr(s, name) != getattr(first, name):
+                raise ValueError(f"ensemble: member {i} has {name} = {getattr(s, name)}, "
+                                 f"member 0 {getattr(first, name)}; members must share it "
+                                 "(e.g. the same box)")  # fmt: skip
+
+
+def _largest(capacities: Sequence[Capacity]) -> Capacity:
+    """Field by field the largest of the members' buffer sizes, skins and approach gaps (a
+    larger skin or gap lists more candidates, never fewer contacts)."""
+    first = capacities[0]
+    sizes = {}
+    for f in dataclasses.fields(first):
+        values = [getattr(c, f.name) for c in capacities]
+        if all(v is None for v in values):
+            sizes[f.name] = None
+        else:
+            sizes[f.name] = max(v for v in values if v is not None)
+    return dataclasses.replace(first, **sizes)
+
+
+def _pad_shapes(shapes: Shapes, width: int) -> Shapes:
+    """The vertex tables padded to `width` vertices (padding: masked, zero)."""
+    extra = width - shapes.max_vertices
+    if extra == 0:
+        return shapes
+
+    def pad(a):
+        a = jnp.asarray(a)
+        if a.ndim >= 2 and a.shape[1] == shapes.max_vertices:
+            widths = [(0, 0), (0, extra)] + [(0, 0)] * (a.ndim - 2)
+            return jnp.pad(a, widths)
+        return a
+
+    return jax.tree_util.tree_map(pad, shapes)
+
+
+def _fit(scene: Scene, state: State, width: int, capacity: Capacity):
+    """The member's scene with `width` vertices and `capacity`, and its state (rebuilt from
+    poses and velocities when the scene changed)."""
+    if scene.shapes.max_vertices == width and scene.capacity == capacity:
+        return scene, state
+    fitted = dataclasses.replace(scene, shapes=_pad_shapes(scene.shapes, width))
+    fitted = fitted.with_capacity(capacity)
+    return fitted, initial_state(fitted, state.q, state.v, state.t)
+
+
+def _stack(trees):
+    leaves0, treedef = jax.tree_util.tree_flatten(trees[0])
+    for i, t in enumerate(trees[1:], start=1):
+        if jax.tree_util.tree_structure(t) != treedef:
+            raise ValueError(f"ensemble: member {i} differs from member 0 in its static "
+                             "structure (configuration, motion or buffers)")  # fmt: skip
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def _place(scene_b, state_b, n: int, devices):
+    """Shard the batch axis over `devices` (default: every local device, when there are
+    several and they divide the batch)."""
+    devices = list(jax.local_devices()) if devices is None else list(devices)
+    if len(devices) <= 1 or n % len(devices):
+        if len(devices) > 1 and n % len(devices):
+            devices = devices[:1]
+        return scene_b, state_b
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(devices), ("batch",))
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    put = lambda a: jax.device_put(a, sharding) if isinstance(a, jax.Array) else a  # noqa: E731
+    return jax.tree_util.tree_map(put, scene_b), jax.tree_util.tree_map(put, state_b)
