@@ -23,7 +23,7 @@ import numpy as np
 from ._config import Capacity
 from ._geometry import Shapes
 from ._scene import Scene
-from ._simulate import initial_state, solve, stable_step
+from ._simulate import initial_state, max_steps_for, solve, stable_step
 from ._state import HARD, Settle, SimulationError, Solution, State, Status
 
 __all__ = ["Ensemble", "ensemble"]
@@ -63,8 +63,8 @@ def ensemble(
       the members.
     - `n_saves`, `series`, `settle`: as for :func:`~jaxballast.solve` (a settled member
       stops on its own; the batch runs until the last one does).
-    - `devices`: shard the batch over these devices (default: all local devices when there
-      are several and they divide the batch; one device otherwise).
+    - `devices`: shard the batch over these devices, which must divide it (default: all
+      local devices when there are several and they divide the batch; one otherwise).
 
     Members must share their bodies and static configuration (an error names what differs).
     States whose scene had to be padded or resized start from their poses and velocities
@@ -77,6 +77,10 @@ def ensemble(
                          f"scenes and {len(states)} states")  # fmt: skip
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ValueError(f"ensemble: duration must be a time > 0 (s); got {duration!r}")
+    if devices is not None and len(scenes) % len(devices):
+        raise ValueError(
+            f"ensemble: {len(devices)} devices do not divide the {len(scenes)} members"
+        )
     _check_alike(scenes)
     dt = float(min(float(stable_step(s)) for s in scenes)) if dt is None else float(dt)
     capacity = _largest([s.capacity for s in scenes])
@@ -122,10 +126,8 @@ def _run_all(scene_b, state_b, duration, dt, n_saves, series, settle, max_steps)
 
 def _batched(scene_b, state_b, duration, dt, n_saves, series, settle) -> Solution:
     dtype = state_b.q.dtype
-    steps = max(1, round(duration / dt)) + 1
-    max_steps = 2 ** math.ceil(math.log2(steps))  # powers of two: a new duration reuses it
     return _run_all(scene_b, state_b, jnp.asarray(duration, dtype), jnp.asarray(dt, dtype),
-                    n_saves, series, settle, max_steps)  # fmt: skip
+                    n_saves, series, settle, max_steps_for(duration, dt))  # fmt: skip
 
 
 def _check_alike(scenes: Sequence[Scene]):
@@ -196,9 +198,7 @@ def _place(scene_b, state_b, n: int, devices):
     """Shard the batch axis over `devices` (default: every local device, when there are
     several and they divide the batch)."""
     devices = list(jax.local_devices()) if devices is None else list(devices)
-    if len(devices) <= 1 or n % len(devices):
-        if len(devices) > 1 and n % len(devices):
-            devices = devices[:1]
+    if len(devices) <= 1 or n % len(devices):  # one device runs the whole batch
         return scene_b, state_b
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 

@@ -57,8 +57,8 @@ from ._version import __version__
 
 __all__ = [
     "save", "load", "save_series", "load_series", "save_vtk", "save_checkpoint",
-    "load_checkpoint", "checkpoint_writer", "save_tree", "load_tree", "atomic_write", "FORMAT",
-    "VERSION",
+    "load_checkpoint", "checkpoint_writer", "save_tree", "load_tree", "atomic_write",
+    "atomic_write_path", "FORMAT", "VERSION",
 ]  # fmt: skip
 
 FORMAT = "jaxballast-state"
@@ -90,6 +90,26 @@ def atomic_write(path, write: Callable[[io.BufferedWriter], None], overwrite: bo
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        _publish(Path(tmp), path, overwrite)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_path(path, write: Callable[[Path], None], overwrite: bool = False) -> Path:
+    """:func:`atomic_write` for writers that take a file name (meshio, matplotlib's movie
+    writers): ``write(tmp)`` fills a temporary file beside `path` (its suffix kept, so the
+    writer sees the format), which then replaces `path` in one rename. Same guarantees:
+    an existing `path` is refused without `overwrite`, and a failed write leaves nothing."""
+    path = Path(path)
+    _refuse_existing(path, overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.chmod(tmp, 0o666 & ~umask())
         _publish(Path(tmp), path, overwrite)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -631,17 +651,8 @@ def save_vtk(path, scene: Scene, state: State, overwrite: bool = False) -> Path:
         data["speed"].append(np.zeros(n_lines))
         data["force"].append(np.asarray(chains.magnitude, float)[keep])
     mesh = meshio.Mesh(xyz, cells, point_data={"velocity": vel}, cell_data=data)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        meshio.write(tmp, mesh, file_format="vtu")
-        os.chmod(tmp, 0o666 & ~umask())
-        _publish(Path(tmp), path, overwrite)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_path(path, lambda tmp: meshio.write(tmp, mesh, file_format="vtu"),
+                             overwrite)  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------

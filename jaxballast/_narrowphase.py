@@ -195,13 +195,18 @@ def vertex_hits(
     return jax.vmap(one)(wa.p, wa.b, wa.e, lengths, wa.vmask)
 
 
+def _previous(vmask: Bool[Array, "... V"]) -> Int[Array, "... V"]:
+    """Index of the vertex before each vertex, cyclic over the valid ones (0 at padding of
+    an empty body)."""
+    v = jnp.arange(vmask.shape[-1])
+    count = jnp.sum(vmask, axis=-1, keepdims=True)
+    return jnp.maximum(jnp.where(v == 0, count - 1, v - 1), 0)
+
+
 def _incoming_lengths(length: Float[Array, "... V"], vmask: Bool[Array, "... V"]):
     """Length of the edge that ends at each vertex (edge k - 1, cyclic over the valid
     vertices) ``(..., V)``; 0 at padding."""
-    v = jnp.arange(length.shape[-1])
-    count = jnp.sum(vmask, axis=-1, keepdims=True)
-    prev = jnp.where(v == 0, count - 1, v - 1)
-    return jnp.where(vmask, jnp.take_along_axis(length, jnp.maximum(prev, 0), axis=-1), 0.0)
+    return jnp.where(vmask, jnp.take_along_axis(length, _previous(vmask), axis=-1), 0.0)
 
 
 # Geometric tolerance as a fraction of each edge's length: a vertex this close to B's
@@ -419,9 +424,7 @@ def _reach(e, depth, vmask):
     90 degrees can lie outside the body: ``delta cos(alpha)`` at a corner of interior angle
     ``alpha``, the largest over the corners (0 where none is acute). ``e (..., V, 2)``,
     ``depth``, ``vmask`` ``(..., V)`` the edge tables."""
-    v = jnp.arange(e.shape[-2])
-    count = jnp.sum(vmask, axis=-1, keepdims=True)
-    prev = jnp.maximum(jnp.where(v == 0, count - 1, v - 1), 0)
+    prev = _previous(vmask)
     e_prev = jnp.take_along_axis(e, prev[..., None], axis=-2)
     depth_prev = jnp.take_along_axis(depth, prev, axis=-1)
     cos = -jnp.sum(e_prev * e, axis=-1)  # cos of the interior angle at vertex k

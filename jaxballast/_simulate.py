@@ -54,7 +54,7 @@ from .integrators import GrainSolver, Park, SemiImplicitEuler
 
 __all__ = [
     "initial_state", "solve", "simulate", "stable_step", "park_solve", "reference_solve",
-    "reference_simulate", "Interrupted", "Checkpoint", "REFERENCE_FRICTION",
+    "reference_simulate", "Interrupted", "Checkpoint", "REFERENCE_FRICTION", "max_steps_for",
 ]  # fmt: skip
 
 REFERENCE_FRICTION = ("regularized", "none")  # friction laws without history
@@ -159,6 +159,12 @@ def _bucket(n: int) -> int:
     while size < n:
         size *= 8
     return size
+
+
+def max_steps_for(duration: float, dt: float) -> int:
+    """The fixed-step solve's default ``max_steps`` for `duration` and `dt` (s): the step
+    count rounded up to ``16 * 8^k``, so durations within a factor of 8 share a program."""
+    return _max_steps(None, duration, dt, False)
 
 
 def _max_steps(max_steps, d, h, adaptive: bool) -> int:

@@ -138,9 +138,12 @@ def build_parser() -> argparse.ArgumentParser:
         "run", help="run the stages of a TOML scene file",
         description="Run the stages of a scene file (jaxballast.scenefile: a fill, then "
         "compactions); print each stage's headline metrics and write metrics.json (the scene "
-        "and every stage's metrics), series.csv (every stage's series, with a stage column) "
+        "and every stage's metrics), series.csv (every stage's series, with a stage column), "
         "state.npz (the final state), final.png (the bed coloured by contact force, with the "
-        "force chains) and series.png (the series against time, stages marked) to --out.",
+        "force chains), series.png (the series against time, stages marked), for a box "
+        "porosity_map.png, with [output] porosity_grid local_porosity.npz, and with --animate "
+        "and --vtk animation.gif and final.vtu to --out. Checkpoints go to OUT.checkpoints/ "
+        "while it runs (--resume continues from them).",
     )  # fmt: skip
     run.add_argument("scene", type=Path, help="the TOML scene file")
     run.add_argument("--out", type=Path, default=Path("runs/scene"), help="result folder")
@@ -255,8 +258,8 @@ def run_scene(args: argparse.Namespace) -> int:
     problem = _check_out(args.out, args.overwrite, names)
     if problem:
         return _refuse(problem, "run")
+    identity = {"precision": "float32" if args.float32 else "float64"}
     try:
-        identity = {"precision": "float32" if args.float32 else "float64"}
         scenefile.check_checkpoints(checkpoints, sf, args.resume, identity)
     except scenefile.SceneFileError as err:
         return _refuse(f"{err} (nothing was run)", "run")
@@ -272,7 +275,7 @@ def run_scene(args: argparse.Namespace) -> int:
         doc = {
             "scene": sf.source,
             "stages": [dict(kind=r.kind, **r.metrics) for r in results],
-            "precision": "float32" if args.float32 else "float64",
+            "precision": identity["precision"],
             "version": _package_version(),
         }
         for r in doc["stages"]:

@@ -74,6 +74,7 @@ from .scenes import (
     FillSpec,
     PrismSpec,
     Vibration,
+    bed_measure,
     compact,
     fill,
     fill_in_lifts,
@@ -304,7 +305,6 @@ def run(
     read back and the unfinished one continues from its checkpoint: the results are bit for
     bit those of an uninterrupted run. The folder must then hold this scene file's
     checkpoints (an error otherwise); without `resume` it must not hold any."""
-    from . import metrics
     from ._io import atomic_write, checkpoint_writer, load_checkpoint, load_tree, save_tree
 
     folder = None if checkpoints is None else Path(checkpoints)
@@ -316,15 +316,14 @@ def run(
             atomic_write(folder / "scene.json", lambda f: f.write(text))
 
     bed = scene_file.bed
-    if isinstance(bed, PrismSpec):
-        scene, state, _ = prism_scene(bed, scene_file.params)
+    prism = isinstance(bed, PrismSpec)
+    lifted = prism and bed.lift is not None  # the fill builds its scenes lift by lift
+    if prism:
         measure = lambda scene, state: prism_measure(scene, state, bed)  # noqa: E731
+        scene, state, _ = (None, None, None) if lifted else prism_scene(bed, scene_file.params)
     else:
+        measure = bed_measure
         scene, state, _ = fill_scene(bed, scene_file.params)
-        measure = lambda scene, state: (  # noqa: E731
-            float(metrics.bed_height(scene, state)),
-            float(metrics.porosity(scene, state)),
-        )
     results = []
     for k, stage in enumerate(scene_file.stages, start=1):
         start = state
@@ -337,32 +336,25 @@ def run(
             continue
         ckpt = dict(on_chunk=None if partial is None else checkpoint_writer(partial, every))
         ckpt["resume"] = load_checkpoint(partial) if resume and partial.exists() else None
-        if isinstance(stage, FillStage) and isinstance(bed, PrismSpec) and bed.lift:
-            # placed and settled lift by lift (checkpointed once the stage is done)
-            lifts = fill_in_lifts(
-                bed,
-                bed.lift,
-                scene_file.params,
-                t_max=stage.t_max,
-                settle_speed=stage.settle_speed,
-                accuracy=stage.accuracy,
-                n_saves=scene_file.n_saves,
-                progress=progress,
-            )
-            out, start = lifts[-1].run, lifts[-1].initial
+        if isinstance(stage, FillStage):
+            extra = {}
+            if lifted:  # placed and settled lift by lift (checkpointed once the stage is done)
+                lifts = fill_in_lifts(
+                    bed, None, scene_file.params, t_max=stage.t_max,
+                    settle_speed=stage.settle_speed, accuracy=stage.accuracy,
+                    n_saves=scene_file.n_saves, progress=progress,
+                )  # fmt: skip
+                out, start, extra = lifts[-1].run, lifts[-1].initial, dict(lifts=len(lifts))
+            else:
+                out = fill(
+                    scene, state, t_max=stage.t_max, settle_speed=stage.settle_speed,
+                    n_saves=scene_file.n_saves, progress=progress,
+                    series=scene_file.n_saves > 0, accuracy=stage.accuracy,
+                    porosity_grid=scene_file.porosity_grid, **ckpt,
+                )  # fmt: skip
             scene, state = out.scene, out.final
             height, porosity = measure(scene, state)
-            summary = dict(bed_height=height, porosity=porosity, lifts=len(lifts))
-            results.append(StageResult("fill", out, _headline(out, summary), start))
-        elif isinstance(stage, FillStage):
-            out = fill(
-                scene, state, t_max=stage.t_max, settle_speed=stage.settle_speed,
-                n_saves=scene_file.n_saves, progress=progress, series=scene_file.n_saves > 0,
-                accuracy=stage.accuracy, porosity_grid=scene_file.porosity_grid, **ckpt,
-            )  # fmt: skip
-            scene, state = out.scene, out.final
-            height, porosity = measure(scene, state)
-            summary = dict(bed_height=height, porosity=porosity)
+            summary = dict(bed_height=height, porosity=porosity, **extra)
             results.append(StageResult("fill", out, _headline(out, summary), start))
         else:
             comp = compact(

@@ -9,7 +9,6 @@ returns the figure). This module imports the core; the core never imports it.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 
 from ._geometry import Shapes, world_vertices
+from ._io import atomic_write_path
 from ._metrics import ForceChains
 from .metrics import unit_of
 
@@ -251,7 +251,7 @@ def animate(
         writer = animation.FFMpegWriter(fps=fps)
     else:
         raise ValueError(f"animate: path must end in .gif or .mp4; got {path.name!r}")
-    if path.exists() and not overwrite:
+    if path.exists() and not overwrite:  # before any frame is drawn
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     grain = np.asarray(shapes.inv_mass) > 0
     frames = None if values is None else np.stack([_grain_values(v, grain) for v in values])
@@ -260,10 +260,9 @@ def animate(
     walls = ax.collections[1] if len(ax.collections) > 1 else None
     if frames is not None:
         grains.set_clim(float(np.min(frames)), float(np.max(frames)))
-    lo = np.min([np.min(np.asarray(world_vertices(shapes, q))[np.asarray(shapes.vmask)], 0)
-                 for q in qs], 0)  # fmt: skip
-    hi = np.max([np.max(np.asarray(world_vertices(shapes, q))[np.asarray(shapes.vmask)], 0)
-                 for q in qs], 0)  # fmt: skip
+    valid = np.asarray(shapes.vmask)
+    points = np.concatenate([np.asarray(world_vertices(shapes, q))[valid] for q in qs])
+    lo, hi = points.min(0), points.max(0)
     pad = 0.02 * float(np.max(hi - lo))
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
@@ -278,15 +277,8 @@ def animate(
         return (grains,)
 
     anim = animation.FuncAnimation(ax.figure, draw, frames=len(times), blit=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    try:
-        anim.save(str(tmp), writer=writer, dpi=dpi)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    save = lambda tmp: anim.save(str(tmp), writer=writer, dpi=dpi)  # noqa: E731
+    return atomic_write_path(path, save, overwrite)
 
 
 def save(fig: Figure | Axes, path, overwrite: bool = False, dpi: int = 150) -> Path:

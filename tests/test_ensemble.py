@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -63,6 +64,8 @@ def test_members_that_cannot_share_a_program_are_refused():
         jb.ensemble(scenes, states[:1], T, DT)
     with pytest.raises(ValueError, match="duration must be a time > 0"):
         jb.ensemble(scenes, states, -1.0, DT)
+    with pytest.raises(ValueError, match="3 devices do not divide the 2 members"):
+        jb.ensemble(scenes, states, T, DT, devices=jax.devices() * 3)
 
 
 _SHARDED = r"""

@@ -2,6 +2,7 @@
 
 from ._compact import Compaction as Compaction
 from ._compact import Vibration as Vibration
+from ._compact import bed_measure as bed_measure
 from ._compact import compact as compact
 from ._compact import vibrated_scene as vibrated_scene
 from ._fill import FillSpec as FillSpec
@@ -21,4 +22,5 @@ __all__ = [
     "FillSpec", "fill_scene", "fill", "place_above", "place_in_region", "PrismSpec",
     "prism_polygon", "prism_core", "prism_measure", "prism_scene", "Vibration", "Compaction",
     "compact", "vibrated_scene", "fill_in_lifts", "Lift",
+    "bed_measure",
 ]  # fmt: skip

@@ -15,7 +15,7 @@ from .._simulate import simulate
 from .._state import Run, Settle, State
 from .._timestep import DEFAULT_ACCURACY, step_for
 
-__all__ = ["Vibration", "Compaction", "compact", "vibrated_scene"]
+__all__ = ["Vibration", "Compaction", "compact", "vibrated_scene", "bed_measure"]
 
 _G = 9.81  # m/s^2, for the peak acceleration ratio only
 
@@ -127,7 +127,7 @@ def compact(
             "compact: the scene needs a container (make_scene(container=...)) for the bed "
             "region, or a measure(scene, state) -> (height, porosity)"
         )
-    measure = _bed if measure is None else measure
+    measure = bed_measure if measure is None else measure
     if max(vibration.bodies) >= scene.n_boundaries:
         raise ValueError(
             f"Vibration.bodies must be boundary indices < {scene.n_boundaries} for this scene; "
@@ -165,5 +165,8 @@ def vibrated_scene(scene: Scene, vibration: Vibration, t0: float) -> Scene:
     )  # fmt: skip
 
 
-def _bed(scene: Scene, state: State) -> tuple[float, float]:
+def bed_measure(scene: Scene, state: State) -> tuple[float, float]:
+    """A box bed's height and porosity ``(h, n)`` (m, -): those of the library's bed region
+    (:func:`jaxballast.metrics.bed_height`, :func:`jaxballast.metrics.porosity`); the
+    default measure of :func:`compact`."""
     return float(metrics.bed_height(scene, state)), float(metrics.porosity(scene, state))

@@ -98,6 +98,26 @@ def _is_convex(region: np.ndarray) -> bool:
     return bool(np.all(cross > 0))
 
 
+def _row(region, y, top, pad, spans):
+    """The row at height `y` for the grains of `spans` ``(w, h)`` in turn: its extent
+    ``(left, right)`` over the row's whole height, the number of grains it takes and its
+    height. The height is that of the tallest grain the row takes and the extent is taken
+    over that height, so the two are settled together (a taller row is narrower in a
+    region that narrows upwards: at most as many grains, at most as tall)."""
+    tallest = spans[0][1]
+    while True:
+        (l0, r0), (l1, r1) = _extent(region, y), _extent(region, min(y + tallest, top))
+        left, right = max(l0, l1) + pad, min(r0, r1) - pad
+        x, count = left, 0
+        while count < len(spans) and x + spans[count][0] <= right:
+            x += spans[count][0] + pad
+            count += 1
+        height = max((h for _, h in spans[:count]), default=tallest)
+        if height <= tallest:
+            return left, right, count, height
+        tallest = height
+
+
 def place_in_region(polygons, region: np.ndarray, gap: float, seed: int):
     """Translate body-frame polygons, each turned by a random angle, into rows inside a
     convex CCW region ``(n, 2)`` (m), from its bottom up: grains sit side by side by their
@@ -115,22 +135,19 @@ def place_in_region(polygons, region: np.ndarray, gap: float, seed: int):
     top = float(region[:, 1].max())
     out, i, y = [], 0, float(region[:, 1].min()) + pad
     while i < len(turned):
-        row_h = max(spans[j][1] for j in range(i, min(i + 64, len(turned))))
-        (l0, r0), (l1, r1) = _extent(region, y), _extent(region, min(y + row_h, top))
-        left, right = max(l0, l1) + pad, min(r0, r1) - pad
+        left, right, count, tallest = _row(region, y, top, pad, spans[i:])
         if right - left < size:
-            if y + row_h >= top:
+            if y + tallest >= top:
                 width = right - left + 2 * pad
                 raise _TooNarrow(f"the region is {width:g} m wide at its top, less than the "
                                  f"largest grain ({size:g} m) with its gaps", size)  # fmt: skip
-            y += row_h + pad
+            y += tallest + pad
             continue
-        x, tallest = left, 0.0
-        while i < len(turned) and x + spans[i][0] <= right:
-            out.append(turned[i] - turned[i].min(axis=0) + np.array([x, y]))
-            x += spans[i][0] + pad
-            tallest = max(tallest, spans[i][1])
-            i += 1
+        x = left
+        for p, (w, _) in zip(turned[i : i + count], spans[i : i + count], strict=True):
+            out.append(p - p.min(axis=0) + np.array([x, y]))
+            x += w + pad
+        i += count
         y = y + tallest + pad
     return out
 

@@ -195,7 +195,7 @@ class Lift:
 
 def fill_in_lifts(
     spec: PrismSpec,
-    lift: float,
+    lift: float | None = None,
     params: Params | None = None,
     config: PhysicsConfig | None = None,
     t_max: float = 3.0,
@@ -210,10 +210,11 @@ def fill_in_lifts(
     `t_max` s of model time each, continuing from the last lift's end) before the next
     lift. Each lift is a scene of its own (its program compiles
     once; the friction history of the grains below starts afresh, their velocities at zero,
-    as after a pause). ``lift`` is the thickness (m, > 0).
+    as after a pause). ``lift`` is the thickness (m, > 0; default ``spec.lift``).
 
     Returns the :class:`Lift` s in order (each lift's start state and run); the last run's
     scene and final state are the finished prism's."""
+    lift = spec.lift if lift is None else lift
     if not (_real(lift) and lift > 0):
         raise ValueError(f"fill_in_lifts: lift must be a thickness > 0 (m); got {lift!r}")
     polys, d_mean, d_max = _grains(spec)
