@@ -208,6 +208,10 @@ def test_a_run_resumed_from_a_checkpoint_file_is_bit_identical(tmp_path):
     _same_run(resumed, full)
     with pytest.raises(ValueError, match="another run: dt"):
         jb.simulate(scene, state, 0.05, 0.5 * DT, **CHECKED, resume=back)
+    with pytest.raises(ValueError, match="every must be a time > 0"):
+        jb.checkpoint_writer(path, every=0.0)
+    with pytest.raises(ValueError, match="resume must be a Checkpoint"):
+        jb.simulate(scene, state, 0.05, DT, **CHECKED, resume="run.ckpt.npz")
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(ValueError, match="run.ckpt.npz is corrupt"):
         jb.load_checkpoint(path)

@@ -69,6 +69,11 @@ def test_a_region_narrower_than_a_grain_is_refused():
         place_in_region(polys, tri, 0.05, 0)
     with pytest.raises(ValueError, match="convex counter-clockwise"):
         place_in_region(polys, tri[::-1], 0.05, 0)
+    box = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"gap must be in \[0, 10\)"):
+        place_in_region(polys, box, -0.1, 0)
+    with pytest.raises(ValueError, match="prism_core: top must be a height > 0"):
+        prism_core(SMALL, top=0.0)
 
 
 def test_a_small_prism_fills_on_its_subgrade_from_a_scene_file():

@@ -135,6 +135,8 @@ def test_animate_writes_a_gif_frame_by_frame(bed, tmp_path):
         viz.animate(shapes, qs, np.linspace(0, 0.4, 5), tmp_path / "run.avi")
     with pytest.raises(ValueError, match="T = len"):
         viz.animate(shapes, qs, np.linspace(0, 0.4, 4), tmp_path / "other.gif")
+    with pytest.raises(ValueError, match="fps must be an integer >= 1"):
+        viz.animate(shapes, qs, np.linspace(0, 0.4, 5), tmp_path / "other.gif", fps=0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.gif"]  # no partial files
 
 

@@ -127,6 +127,8 @@ def place_in_region(polygons, region: np.ndarray, gap: float, seed: int):
     region = np.asarray(region, float)
     if region.ndim != 2 or region.shape[1] != 2 or len(region) < 3 or not _is_convex(region):
         raise ValueError("region must be a convex counter-clockwise polygon (n >= 3, 2)")
+    if not (isinstance(gap, (int, float)) and math.isfinite(gap) and 0 <= gap < 10):
+        raise ValueError(f"place_in_region: gap must be in [0, 10) (grain sizes); got {gap!r}")
     rng = np.random.default_rng(seed + 7919)
     turned = [_turn(p, rng.uniform(0, 2 * np.pi)) for p in polygons]
     spans = [np.ptp(p, axis=0) for p in turned]
