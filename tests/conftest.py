@@ -16,6 +16,14 @@ if (
     _OWN_CACHE = tempfile.mkdtemp(prefix="jaxballast-test-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE  # workers inherit it
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# XLA:CPU's older loop emitters compile the suite's programs in about two thirds of the time
+# of its fusion emitters (4.3 s -> 2.9 s for a small explicit solve, no slower to run); the
+# suite is compile-bound. JAXBALLAST_TEST_XLA_DEFAULTS=1 keeps XLA's defaults.
+_FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
+if os.environ.get("JAXBALLAST_TEST_XLA_DEFAULTS", "0") != "1" and _FAST_COMPILE not in (
+    os.environ.get("XLA_FLAGS", "")
+):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
 
 import jax  # noqa: E402
 

@@ -46,7 +46,11 @@ def test_the_base_shakes_the_bed_and_it_settles_with_the_base_back_at_rest(shake
     after = reached & (ts > t0 + VERTICAL.duration + 0.05)
     peak = VERTICAL.amplitude[1] * 2 * math.pi * VERTICAL.frequency
     assert np.max(speed[during]) > 0.5 * peak, speed[during]
-    assert after.any() and np.max(speed[after]) < peak, speed[after]
+    # after it, the grains calm down: the saves after the ramp-down (if the settle stop came
+    # late enough to reach one) and the final state are slower than the base's peak speed
+    assert np.all(speed[after] < peak), speed[after]
+    final_speed = np.hypot(np.asarray(run.final.v)[:, 0], np.asarray(run.final.v)[:, 1])
+    assert np.max(final_speed) < 0.5 * peak, final_speed
     # nobody left the box; the bed did not loosen (a poured bed settles when shaken)
     x0, y0, x1, _ = jb.metrics.container(scene)
     q = np.asarray(run.final.q)
