@@ -933,14 +933,20 @@ def _energy_slack(scene: Scene, state: State) -> Float[Array, ""]:
     return 0.05 * d * jnp.maximum(weight, 1e-300) + 0.05 * kinetic_energy(scene, state.v) + 1e-12
 
 
-@eqx.filter_jit
 def _energy(scene: Scene, state: State):
-    """Mechanical energy (J/m) of a state (kinetic, potential, elastic), in a program of its
-    own for simulate's check: the run programs stay those of :func:`solve`."""
+    """Mechanical energy (J/m) of a state (kinetic, potential, elastic), outside the run
+    programs for simulate's check (they stay those of :func:`solve`): the contacts from
+    :func:`jaxballast.metrics.contacts` (the program the metrics of a run use too), the sums
+    in a small program of their own."""
+    return _energy_of(scene, state, _m.contacts(scene, state))
+
+
+@eqx.filter_jit
+def _energy_of(scene: Scene, state: State, cf):
     return (
         _m.kinetic_energy(scene, state)
         + _m.potential_energy(scene, state)
-        + _m.elastic_energy(scene, state)
+        + _m.elastic_energy(scene, state, cf)
     )
 
 

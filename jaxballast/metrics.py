@@ -152,10 +152,11 @@ def potential_energy(scene, state: State) -> Float[Array, ""]:
     return jnp.sum(scene.shapes.mass[: scene.n_grains] * scene.params.g * state.q[:, 1])
 
 
-def elastic_energy(scene, state: State) -> Float[Array, ""]:
+def elastic_energy(scene, state: State, cf: ContactForces | None = None) -> Float[Array, ""]:
     """Energy stored in the contact springs (J/m): ``c Delta^2 / 2`` per acting contact and
-    ``k_t xi^2 / 2`` per stick spring."""
-    cf = contacts(scene, state)
+    ``k_t xi^2 / 2`` per stick spring; `cf` the contact forces of ``state`` if already
+    computed (:func:`contacts`)."""
+    cf = _given(scene, state, cf)
     sh, p = scene.shapes, scene.params
     m_star = 1.0 / (sh.inv_mass[cf.body_a] + sh.inv_mass[cf.body_b])
     c = m_star * p.k_c**2

@@ -16,9 +16,10 @@ VERTICAL = Vibration(bodies=(0,), amplitude=(0.0, 0.5e-3), frequency=35.0, durat
 @pytest.fixture(scope="module")
 def bed():
     """Twenty grains poured into a box and settled (the fill of tests/test_fill.py: the same
-    program, loaded from the session's compilation cache when that module compiled it)."""
+    program, loaded from the session's compilation cache when that module compiled it, run
+    at the stable step: a bed to shake, not an accuracy test)."""
     scene, state, _ = fill_scene(FillSpec(n_grains=20, seed=2))
-    run = fill(scene, state, t_max=2.0, n_saves=10)
+    run = fill(scene, state, t_max=2.0, n_saves=10, accuracy="stable")
     assert bool(run.solution.settled)
     return run.scene, run.final
 

@@ -18,7 +18,7 @@ def bed():
     from jaxballast.scenes import FillSpec, fill, fill_scene
 
     scene, state, _ = fill_scene(FillSpec(n_grains=6, seed=0), jb.Params(friction=0.6))
-    run = fill(scene, state, t_max=1.0)
+    run = fill(scene, state, t_max=1.0, accuracy="stable")  # a bed, quickly
     return run.scene, run.final
 
 
@@ -146,7 +146,7 @@ def _ensemble_beds():
     for seed in (0, 1):  # one box for both: an ensemble's members share their container
         spec = FillSpec(n_grains=6, seed=seed, width=0.3, wall_height=0.25)
         scene, state, _ = fill_scene(spec, jb.Params(friction=0.6))
-        run = fill(scene, state, t_max=1.0)
+        run = fill(scene, state, t_max=1.0, accuracy="stable")  # a bed, quickly
         beds.append((run.scene, run.final))
     return jb.stack_members([b[0] for b in beds], [b[1] for b in beds])
 

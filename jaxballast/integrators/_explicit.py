@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 import diffrax
+import equinox as eqx
 
 from .._contacts import ContactState, commit, init_contacts
 from .._dynamics import accelerations, advance_tools, fresh_loads, observe
@@ -44,18 +45,25 @@ class SemiImplicitEuler(GrainSolver):
         return state.contacts
 
     def step(self, terms, t0, t1, y0: Kin, args, solver_state: ContactState, made_jump):
-        scene = args
-        h = t1 - t0
-        load, cf, reactions, found, cs = fresh_loads(
-            scene, t0, y0.q, y0.v, solver_state, h, y0.tools
-        )
-        cs = commit(cs, found, cf)
-        v1 = y0.v + h * accelerations(scene, load)
-        q1 = y0.q + h * v1
-        obs = None if y0.obs is None else observe(scene, cf, reactions)
-        tools = advance_tools(scene, t0, t1, y0.tools, reactions)
-        y1 = Kin(q1, v1, step_status(scene, cs, q1, v1, y0.status, tools=tools), obs, tools)
+        y1, cs = _advance(args, t0, t1, y0, solver_state)
         return y1, None, dict(y0=y0, y1=y1), cs, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0: Kin, args):
         return terms.vf(t0, y0, args)
+
+
+@eqx.filter_jit
+def _advance(scene, t0, t1, y0: Kin, cs: ContactState) -> tuple[Kin, ContactState]:
+    """One step from ``(t0, y0)`` to ``t1``: the state and the committed contacts. A jitted
+    function of its own: diffrax traces a solver's step several times per solve (shapes,
+    then the loop), and JAX traces a jitted function once per argument structure, so the
+    contact pipeline is traced once per solve program instead of four times."""
+    h = t1 - t0
+    load, cf, reactions, found, cs = fresh_loads(scene, t0, y0.q, y0.v, cs, h, y0.tools)
+    cs = commit(cs, found, cf)
+    v1 = y0.v + h * accelerations(scene, load)
+    q1 = y0.q + h * v1
+    obs = None if y0.obs is None else observe(scene, cf, reactions)
+    tools = advance_tools(scene, t0, t1, y0.tools, reactions)
+    y1 = Kin(q1, v1, step_status(scene, cs, q1, v1, y0.status, tools=tools), obs, tools)
+    return y1, cs

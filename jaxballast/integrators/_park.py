@@ -441,7 +441,9 @@ class Park(GrainSolver):
                 "Park needs a ParkState as solver state, got "
                 f"{type(solver_state).__name__}: run it through jaxballast.solve"
             )
-        scene = args
+        return _park_step(self, t0, t1, y0, args, solver_state)
+
+    def _step(self, t0, t1, y0: Kin, scene: Scene, solver_state: ParkState):
         h = t1 - t0
         st = _respaced(y0.q, y0.v, solver_state, h)
         hist = _history(y0.q, y0.v, st, h, self.method)
@@ -551,6 +553,13 @@ def park_state(scene: Scene, state, dt):
     (:meth:`Park.start`). :func:`jaxballast.solve` does this itself; use it to inspect or
     to hand-build the start of an implicit run."""
     return dataclasses.replace(state, contacts=_start(scene, state, dt))
+
+
+@eqx.filter_jit
+def _park_step(solver: Park, t0, t1, y0: Kin, scene: Scene, solver_state: ParkState):
+    """:meth:`Park.step` in a jitted function of its own: diffrax traces a solver's step
+    several times per solve, JAX a jitted function once per argument structure."""
+    return solver._step(t0, t1, y0, scene, solver_state)
 
 
 @eqx.filter_jit
