@@ -192,6 +192,20 @@ class TuneStep:
     agreement: float = math.nan
 
 
+def forward_value_and_grad(value: Callable) -> Callable:
+    """``u -> (value(u), grad value(u))`` by forward mode: the ``jax.jvp`` along each unit
+    vector of ``u`` ``(P,)``, vmapped (one program, P tangents carried through one run);
+    ``value`` must be forward-differentiable (for a solve, ``diffrax.ForwardMode()``)."""
+
+    def both(u):
+        u = jnp.asarray(u)
+        basis = jnp.eye(u.shape[0], dtype=u.dtype)
+        values, slopes = jax.vmap(lambda e: jax.jvp(value, (u,), (e,)))(basis)
+        return values[0], slopes
+
+    return both
+
+
 def gradient_check(value, u, grad, step: float = 0.05):
     r"""Whether a gradient says anything about the objective at the scale an optimiser moves
     on. A granular bed is chaotic: over a long horizon the gradient of one trajectory grows
@@ -236,6 +250,7 @@ def tune(
     check: bool = False,
     check_step: float = 0.05,
     tolerance: float = 0.5,
+    mode: str = "reverse",
 ) -> Tuned:
     """Minimise ``objective(frequency, amplitude) -> value`` (a differentiable scalar, e.g.
     :func:`compaction_objective`'s first output with the scene bound, or a mean over seeds)
@@ -246,11 +261,21 @@ def tune(
     evaluation. With `check`, every iteration also runs :func:`gradient_check` at
     `check_step` (in ``u``) and, when its ratio is not within `tolerance` of 1 (the
     automatic gradient does not predict the objective's change over that step), steps on the
-    difference gradient instead (``TuneStep.source == "fd"``). Raises ``ValueError`` for a
-    start outside the bounds or a non-finite value
-    or gradient (the horizon is then too long for a meaningful gradient)."""
+    difference gradient instead (``TuneStep.source == "fd"``).
+
+    `mode` ``"reverse"`` (default): ``jax.value_and_grad`` (the solve's checkpointed adjoint,
+    memory bounded in the horizon). ``"forward"``: one ``jax.jvp`` per parameter, batched
+    with ``jax.vmap`` into one program (no stored trajectory; for two parameters about as
+    costly as reverse mode); the objective's solve must then take forward mode
+    (``compaction_objective(..., adjoint=diffrax.ForwardMode())``). Both give the same
+    gradient to round-off.
+
+    Raises ``ValueError`` for a start outside the bounds, an unknown `mode` or a non-finite
+    value or gradient (the horizon is then too long for a meaningful gradient)."""
     if not (isinstance(n_iter, int) and n_iter >= 1):
         raise ValueError(f"tune: n_iter must be an integer >= 1; got {n_iter!r}")
+    if mode not in ("reverse", "forward"):
+        raise ValueError(f"tune: mode must be 'reverse' or 'forward'; got {mode!r}")
     f0, a0 = (float(x) for x in start)
     if not (bounds.frequency[0] <= f0 <= bounds.frequency[1]):
         raise ValueError(f"tune: the start frequency {f0:g} Hz is outside {bounds.frequency}")
@@ -268,7 +293,9 @@ def tune(
         nu, amp = bounds.point(u)
         return objective(nu, amp)
 
-    value_and_grad = jax.value_and_grad(value)
+    value_and_grad = (
+        jax.value_and_grad(value) if mode == "reverse" else forward_value_and_grad(value)
+    )
     path = []
     for k in range(n_iter):
         v, g = value_and_grad(u)

@@ -177,7 +177,8 @@ class TuneSpec:
     (s, > 0) and its `ramp` (s, >= 0), the `iterations` (>= 1) of adam at `learning_rate`
     (> 0), the objective's `window` (in (0, 1]) of its `n_saves` (>= 1), and whether to
     `check` every gradient against differences at `check_step` (> 0, in the optimiser's
-    unbounded parameters) and step on those when it fails (:func:`jaxballast.tune`)."""
+    unbounded parameters) and step on those when it fails, and the differentiation `mode`
+    (``"reverse"``, the checkpointed adjoint, or ``"forward"``) (:func:`jaxballast.tune`)."""
 
     bounds: TuneBounds
     start: tuple[float, float] | None = None
@@ -189,10 +190,12 @@ class TuneSpec:
     n_saves: int = 20
     check: bool = False
     check_step: float = 0.05
+    mode: str = "reverse"
 
 
 _TUNE = {"frequency", "amplitude", "max_peak_acceleration", "start", "duration", "ramp",
-         "iterations", "learning_rate", "window", "n_saves", "check", "check_step"}  # fmt: skip
+         "iterations", "learning_rate", "window", "n_saves", "check", "check_step",
+         "mode"}  # fmt: skip
 
 
 def _tune_spec(table, where: str) -> TuneSpec:
@@ -229,10 +232,13 @@ def _tune_spec(table, where: str) -> TuneSpec:
     if not isinstance(check, bool):
         raise SceneFileError(f"{where}: [tune] check must be true or false; got {check!r}")
     _positive(table.get("check_step", 0.05), "check_step", "-", f"{where}: [tune]")
+    mode = table.get("mode", "reverse")
+    if mode not in ("reverse", "forward"):
+        raise SceneFileError(f'{where}: [tune] mode must be "reverse" or "forward"; got {mode!r}')
     return TuneSpec(
         bounds, start, float(table.get("duration", 0.3)), float(ramp),
         table.get("iterations", 10), float(table.get("learning_rate", 0.3)), float(window),
-        table.get("n_saves", 20), check, float(table.get("check_step", 0.05)),
+        table.get("n_saves", 20), check, float(table.get("check_step", 0.05)), mode,
     )  # fmt: skip
 
 
@@ -613,6 +619,7 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
     compaction (its bodies and direction; a vertical base without one) on the settled bed
     with :func:`jaxballast.tune` as its ``[tune]`` table says. ``log(k, step)`` after each
     iteration. Returns the fill's :class:`StageResult` and the :class:`~jaxballast.Tuned`."""
+    import diffrax
     import optax
 
     spec = scene_file.tune
@@ -639,11 +646,12 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
         return compaction_objective(
             scene, state, frequency, amplitude, duration=spec.duration, dt=dt, bodies=bodies,
             direction=direction, ramp=spec.ramp, window=spec.window, n_saves=spec.n_saves,
+            adjoint=diffrax.ForwardMode() if spec.mode == "forward" else None,
         )[0]  # fmt: skip
 
     tuned = _tune_vibration(
         objective, spec.bounds, start, n_iter=spec.iterations,
         optimizer=optax.adam(spec.learning_rate), log=log, check=spec.check,
-        check_step=spec.check_step,
+        check_step=spec.check_step, mode=spec.mode,
     )  # fmt: skip
     return filled, tuned

@@ -16,9 +16,10 @@ if (
     _OWN_CACHE = tempfile.mkdtemp(prefix="jaxballast-test-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE  # workers inherit it
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-# XLA:CPU's older loop emitters compile the suite's programs in about two thirds of the time
-# of its fusion emitters (4.3 s -> 2.9 s for a small explicit solve, no slower to run); the
-# suite is compile-bound. JAXBALLAST_TEST_XLA_DEFAULTS=1 keeps XLA's defaults.
+# XLA:CPU's loop emitters compile the suite's programs in about two thirds of the time of its
+# fusion emitters (the XLA compile of a small explicit solve: 3.0 s -> 2.0 s; its run no
+# slower), and the suite is compile-bound (686 s -> 459 s of pytest on 2 cores). Results can
+# differ in the last bits from XLA's defaults; JAXBALLAST_TEST_XLA_DEFAULTS=1 keeps those.
 _FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
 if os.environ.get("JAXBALLAST_TEST_XLA_DEFAULTS", "0") != "1" and _FAST_COMPILE not in (
     os.environ.get("XLA_FLAGS", "")

@@ -200,7 +200,7 @@ def test_the_tune_command_tunes_the_first_compaction_within_its_limits(tmp_path,
     doc = _doc(TINY)
     doc["tune"] = {"frequency": [20.0, 50.0], "amplitude": [0.0001, 0.001],
                    "max_peak_acceleration": 3.0, "duration": 0.05, "iterations": 2,
-                   "n_saves": 10}  # fmt: skip
+                   "n_saves": 10, "mode": "forward"}  # fmt: skip  # jb.tune's tests: reverse
     path = tmp_path / "tune.toml"
     path.write_text(_toml(doc))
     out = tmp_path / "tuned"
@@ -227,7 +227,11 @@ def test_the_tune_command_tunes_the_first_compaction_within_its_limits(tmp_path,
     path.write_text(_toml(doc))
     assert cli.main(["tune", str(path), "--out", str(tmp_path / "y")]) == 2
     assert "window must be in (0, 1]" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    doc["tune"]["window"], doc["tune"]["mode"] = 0.25, "adjoint"
+    path.write_text(_toml(doc))
+    assert cli.main(["tune", str(path), "--out", str(tmp_path / "z")]) == 2
+    assert 'mode must be "reverse" or "forward"' in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in ("x", "y", "z"))
 
 
 def _toml(doc) -> str:

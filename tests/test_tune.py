@@ -4,11 +4,14 @@ One settled 6-grain bed, one horizon: every test shares the objective's programs
 
 import math
 
+import diffrax
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxballast as jb
+from jaxballast._tune import forward_value_and_grad
 
 DT, DURATION = 5e-5, 0.05  # s
 
@@ -52,6 +55,20 @@ def test_the_objectives_gradient_matches_central_differences(bed):
             fd = (float(obj(*up)) - float(obj(*down))) / (2 * h)
             good.append(_agrees(fd, g))
         assert any(a and b for a, b in zip(good, good[1:], strict=False)), (g, good)
+    # forward mode (one jvp per parameter, vmapped; diffrax.ForwardMode) gives the same
+    # gradient: the differences above check it too
+    scene, state = bed
+    forward = _forward_objective(bed)
+    v_fwd, g_fwd = forward_value_and_grad(lambda u: forward(u[0], u[1]))(jnp.array([f0, a0]))
+    assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g_fwd), [float(g_f), float(g_a)], rtol=1e-8)
+
+
+def _forward_objective(bed):
+    scene, state = bed
+    return lambda f, a: jb.compaction_objective(
+        scene, state, f, a, duration=DURATION, dt=DT, n_saves=10, adjoint=diffrax.ForwardMode()
+    )[0]
 
 
 def test_the_objective_is_the_change_of_the_centre_of_gravity_height(bed):
@@ -82,6 +99,10 @@ def test_tune_keeps_every_iterate_within_the_bounds_and_the_acceleration_limit(b
     assert out.path[0].amplitude == pytest.approx(5e-4, rel=1e-6)
     assert out.path[1].frequency != out.path[0].frequency  # it moved
     assert out.best.value == min(s.value for s in out.path)
+    # forward mode takes the same first step (the same gradient, to round-off)
+    fwd = jb.tune(_forward_objective(bed), bounds, (35.0, 5e-4), n_iter=2, mode="forward")
+    assert fwd.path[0].grad_norm == pytest.approx(out.path[0].grad_norm, rel=1e-8)
+    assert fwd.path[1].frequency == pytest.approx(out.path[1].frequency, rel=1e-8)
 
 
 def test_bad_tuning_input_is_refused_naming_it():
@@ -102,6 +123,8 @@ def test_bad_tuning_input_is_refused_naming_it():
         jb.tune(lambda f, a: f * a, bounds, (50.0, 1e-3))  # Gamma = 10 > 3
     with pytest.raises(ValueError, match="n_iter must be an integer >= 1"):
         jb.tune(lambda f, a: f * a, bounds, (35.0, 5e-4), n_iter=0)
+    with pytest.raises(ValueError, match="mode must be 'reverse' or 'forward'"):
+        jb.tune(lambda f, a: f * a, bounds, (35.0, 5e-4), mode="backward")
     # the map from unbounded parameters to the feasible set, and back
     u = bounds.unbounded(30.0, 4e-4)
     f, a = bounds.point(u)
@@ -122,8 +145,6 @@ def test_a_gradient_that_does_not_predict_the_objective_is_caught_and_replaced()
     the bowl's, as contact events swamp a long horizon's; over the check's step the ripple
     averages out, so the differences see the bowl. The check flags it and the tuning steps
     on the differences, reaching the bowl's minimum; without the check it wanders."""
-    import jax.numpy as jnp
-
     bounds = jb.TuneBounds(frequency=(10.0, 60.0), amplitude=(1e-4, 2e-3))
     bowl = lambda f, a: ((f - 40.0) / 10.0) ** 2 + ((a - 1e-3) / 5e-4) ** 2
     ripple = lambda f, a: bowl(f, a) + 1e-2 * jnp.sin(1e5 * f / 40.0)
