@@ -92,9 +92,10 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from ._config import Params
+from ._ensemble import stack_members
 from ._grading import Grading
 from ._timestep import DEFAULT_ACCURACY, check_accuracy, step_for
-from ._tune import TuneBounds, Tuned, compaction_objective
+from ._tune import TuneBounds, Tuned, compaction_objective, ensemble_objective
 from ._tune import tune as _tune_vibration
 from .scenes import (
     FillSpec,
@@ -178,7 +179,10 @@ class TuneSpec:
     (> 0), the objective's `window` (in (0, 1]) of its `n_saves` (>= 1), and whether to
     `check` every gradient against differences at `check_step` (> 0, in the optimiser's
     unbounded parameters) and step on those when it fails, and the differentiation `mode`
-    (``"reverse"``, the checkpointed adjoint, or ``"forward"``) (:func:`jaxballast.tune`)."""
+    (``"reverse"``, the checkpointed adjoint, or ``"forward"``) (:func:`jaxballast.tune`).
+    `seeds` (distinct integers; None: the bed's own seed only): the objective is then the
+    mean over one bed filled per seed (:func:`jaxballast.ensemble_objective`, one vmapped
+    program), which a single bed's chaotic objective needs to become smooth."""
 
     bounds: TuneBounds
     start: tuple[float, float] | None = None
@@ -191,11 +195,12 @@ class TuneSpec:
     check: bool = False
     check_step: float = 0.05
     mode: str = "reverse"
+    seeds: tuple[int, ...] | None = None
 
 
 _TUNE = {"frequency", "amplitude", "max_peak_acceleration", "start", "duration", "ramp",
          "iterations", "learning_rate", "window", "n_saves", "check", "check_step",
-         "mode"}  # fmt: skip
+         "mode", "seeds"}  # fmt: skip
 
 
 def _tune_spec(table, where: str) -> TuneSpec:
@@ -235,10 +240,20 @@ def _tune_spec(table, where: str) -> TuneSpec:
     mode = table.get("mode", "reverse")
     if mode not in ("reverse", "forward"):
         raise SceneFileError(f'{where}: [tune] mode must be "reverse" or "forward"; got {mode!r}')
+    seeds = table.get("seeds")
+    if seeds is not None:
+        ints = isinstance(seeds, list) and all(
+            isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds
+        )
+        if not ints or not seeds or len(set(seeds)) != len(seeds):
+            raise SceneFileError(
+                f"{where}: [tune] seeds must be a list of distinct integers >= 0; got {seeds!r}"
+            )
+        seeds = tuple(seeds)
     return TuneSpec(
         bounds, start, float(table.get("duration", 0.3)), float(ramp),
         table.get("iterations", 10), float(table.get("learning_rate", 0.3)), float(window),
-        table.get("n_saves", 20), check, float(table.get("check_step", 0.05)), mode,
+        table.get("n_saves", 20), check, float(table.get("check_step", 0.05)), mode, seeds,
     )  # fmt: skip
 
 
@@ -617,7 +632,8 @@ def _headline(out, summary: dict) -> dict:
 def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[StageResult, Tuned]:
     """``jaxballast tune``: run the file's fill stage, then tune the vibration of its first
     compaction (its bodies and direction; a vertical base without one) on the settled bed
-    with :func:`jaxballast.tune` as its ``[tune]`` table says. ``log(k, step)`` after each
+    with :func:`jaxballast.tune` as its ``[tune]`` table says (over one bed per seed of its
+    `seeds`, averaged, when it gives them). ``log(k, step)`` after each
     iteration. Returns the fill's :class:`StageResult` and the :class:`~jaxballast.Tuned`."""
     import diffrax
     import optax
@@ -629,6 +645,17 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
     only_fill = dataclasses.replace(scene_file, stages=(first,))
     filled = run(only_fill, progress=progress)[0]
     scene, state = filled.run.scene, filled.run.final
+    own = scene_file.bed.seed
+    filled_by_seed = {own: (scene, state)}
+    for seed in spec.seeds or ():  # an ensemble: one bed per seed (the file's own reused)
+        if seed not in filled_by_seed:
+            bed = dataclasses.replace(scene_file.bed, seed=seed)
+            if isinstance(bed, FillSpec):  # the box of the file's own bed: members share it
+                x0, y0, x1, y1 = scene.container
+                bed = dataclasses.replace(bed, width=x1 - x0, wall_height=y1 - y0)
+            member = run(dataclasses.replace(only_fill, bed=bed), progress=progress)[0].run
+            filled_by_seed[seed] = (member.scene, member.final)
+    beds = [filled_by_seed[seed] for seed in (spec.seeds or (own,))]
     compaction = next((s for s in scene_file.stages if isinstance(s, CompactStage)), None)
     bodies, direction = (0,), (0.0, 1.0)
     start = spec.start
@@ -640,14 +667,23 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
     if start is None:
         b = spec.bounds
         start = (0.5 * sum(b.frequency), 0.5 * sum(b.amplitude))
-    dt = step_for(scene, compaction.accuracy if compaction is not None else DEFAULT_ACCURACY)
+    accuracy = compaction.accuracy if compaction is not None else DEFAULT_ACCURACY
+    dt = min(step_for(sc, accuracy) for sc, _ in beds)  # one step for every member
+    kwargs = dict(
+        duration=spec.duration, dt=dt, bodies=bodies, direction=direction, ramp=spec.ramp,
+        window=spec.window, n_saves=spec.n_saves,
+        adjoint=diffrax.ForwardMode() if spec.mode == "forward" else None,
+    )  # fmt: skip
+    if spec.seeds is None:
 
-    def objective(frequency, amplitude):
-        return compaction_objective(
-            scene, state, frequency, amplitude, duration=spec.duration, dt=dt, bodies=bodies,
-            direction=direction, ramp=spec.ramp, window=spec.window, n_saves=spec.n_saves,
-            adjoint=diffrax.ForwardMode() if spec.mode == "forward" else None,
-        )[0]  # fmt: skip
+        def objective(frequency, amplitude):
+            return compaction_objective(scene, state, frequency, amplitude, **kwargs)[0]
+
+    else:
+        scene_b, state_b = stack_members([b[0] for b in beds], [b[1] for b in beds])
+
+        def objective(frequency, amplitude):
+            return ensemble_objective(scene_b, state_b, frequency, amplitude, **kwargs)[0]
 
     tuned = _tune_vibration(
         objective, spec.bounds, start, n_iter=spec.iterations,

@@ -200,7 +200,9 @@ def test_the_tune_command_tunes_the_first_compaction_within_its_limits(tmp_path,
     doc = _doc(TINY)
     doc["tune"] = {"frequency": [20.0, 50.0], "amplitude": [0.0001, 0.001],
                    "max_peak_acceleration": 3.0, "duration": 0.05, "iterations": 2,
-                   "n_saves": 10, "mode": "forward"}  # fmt: skip  # jb.tune's tests: reverse
+                   "n_saves": 10, "mode": "forward", "seeds": [1, 2]}  # fmt: skip
+    # forward mode over an ensemble of two beds (the file's seed 1 and seed 2); jb.tune's
+    # own tests take reverse mode and single beds
     path = tmp_path / "tune.toml"
     path.write_text(_toml(doc))
     out = tmp_path / "tuned"
@@ -231,6 +233,12 @@ def test_the_tune_command_tunes_the_first_compaction_within_its_limits(tmp_path,
     path.write_text(_toml(doc))
     assert cli.main(["tune", str(path), "--out", str(tmp_path / "z")]) == 2
     assert 'mode must be "reverse" or "forward"' in capsys.readouterr().err
+    doc["tune"]["mode"] = "reverse"
+    for seeds in ([1, 1], [], [-1], [1.5]):
+        doc["tune"]["seeds"] = seeds
+        path.write_text(_toml(doc))
+        assert cli.main(["tune", str(path), "--out", str(tmp_path / "z")]) == 2
+        assert "seeds must be a list of distinct integers >= 0" in capsys.readouterr().err
     assert not any((tmp_path / name).exists() for name in ("x", "y", "z"))
 
 
