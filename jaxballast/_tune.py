@@ -126,13 +126,16 @@ def compaction_objective(
     window: float = 0.25,
     n_saves: int = 20,
     adjoint=None,
+    solver=None,
 ):
     """``J`` (m, module docstring) for a vibration of ``frequency`` (Hz) and ``amplitude``
     (m; both may be traced) of the boundary bodies `bodies` along `direction` (a unit vector
     ``(x, y)``), from ``state`` for `duration` s at step `dt`, `ramp` s up and down,
     averaged over the saves in the last `window` (a fraction in (0, 1]) of `n_saves`.
     Differentiable with ``jax.grad`` (checkpointed adjoint) and ``jax.jvp`` (pass
-    ``adjoint=diffrax.ForwardMode()``). Returns ``(J, solution)``."""
+    ``adjoint=diffrax.ForwardMode()``), through the explicit scheme (default) or any
+    `solver` :func:`jaxballast.solve` takes (e.g. ``jaxballast.Park()``). Returns
+    ``(J, solution)``."""
     if not (0 < window <= 1):
         raise ValueError(f"compaction_objective: window must be in (0, 1]; got {window!r}")
     if not (isinstance(n_saves, int) and n_saves >= 1):
@@ -152,7 +155,7 @@ def compaction_objective(
     shaken = scene.with_motion(
         amplitude=amp, frequency=freq, t_start=t0, t_end=t0 + duration, ramp=ramp
     )
-    sol = solve(shaken, state, duration, dt, n_saves=n_saves, adjoint=adjoint)
+    sol = solve(shaken, state, duration, dt, n_saves=n_saves, adjoint=adjoint, solver=solver)
     mass = scene.shapes.mass[: scene.n_grains]
     cog = jnp.sum(mass * sol.q[:, :, 1], axis=1) / jnp.sum(mass)  # (n_saves,) m
     k = max(1, int(round(window * n_saves)))

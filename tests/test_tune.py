@@ -64,6 +64,29 @@ def test_the_objectives_gradient_matches_central_differences(bed):
     np.testing.assert_allclose(np.asarray(g_fwd), [float(g_f), float(g_a)], rtol=1e-8)
 
 
+@pytest.mark.slow  # CI: Park's gradients against differences (tests/test_park_gradients.py)
+def test_the_objectives_gradient_through_park_matches_central_differences(bed):
+    """Forward mode through the implicit solver (Park, at twice the explicit step) for both
+    vibration parameters, against central differences on a plateau of steps."""
+    scene, state = bed
+    obj = lambda f, a: jb.compaction_objective(
+        scene, state, f, a, duration=0.02, dt=2 * DT, n_saves=10, solver=jb.Park(),
+        adjoint=diffrax.ForwardMode(),
+    )[0]  # fmt: skip
+    f0, a0 = 35.0, 5e-4
+    value, (g_f, g_a) = forward_value_and_grad(lambda u: obj(u[0], u[1]))(jnp.array([f0, a0]))
+    assert np.isfinite(value) and np.isfinite(g_f) and np.isfinite(g_a)
+    for g, steps, shift in (
+        (float(g_f), np.logspace(-2, -6, 5), lambda h: ((f0 + h, a0), (f0 - h, a0))),
+        (float(g_a), np.logspace(-8, -11, 4), lambda h: ((f0, a0 + h), (f0, a0 - h))),
+    ):
+        good = []
+        for h in steps:
+            up, down = shift(h)
+            good.append(_agrees((float(obj(*up)) - float(obj(*down))) / (2 * h), g))
+        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (g, good)
+
+
 def _forward_objective(bed):
     scene, state = bed
     return lambda f, a: jb.compaction_objective(
