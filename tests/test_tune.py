@@ -44,17 +44,8 @@ def test_the_objectives_gradient_matches_central_differences(bed):
     obj = objective(bed)
     f0, a0 = 35.0, 5e-4
     value, (g_f, g_a) = jax.value_and_grad(obj, argnums=(0, 1))(f0, a0)
-    assert np.isfinite(value) and np.isfinite(g_f) and np.isfinite(g_a)
-    for g, steps, shift in (
-        (float(g_f), np.logspace(-2, -6, 5), lambda h: ((f0 + h, a0), (f0 - h, a0))),
-        (float(g_a), np.logspace(-8, -11, 4), lambda h: ((f0, a0 + h), (f0, a0 - h))),
-    ):
-        good = []
-        for h in steps:
-            up, down = shift(h)
-            fd = (float(obj(*up)) - float(obj(*down))) / (2 * h)
-            good.append(_agrees(fd, g))
-        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (g, good)
+    assert np.isfinite(value)
+    _matches_central_differences(obj, (f0, a0), (g_f, g_a))
     # forward mode (one jvp per parameter, vmapped; diffrax.ForwardMode) gives the same
     # gradient: the differences above check it too
     scene, state = bed
@@ -75,10 +66,18 @@ def test_the_objectives_gradient_through_park_matches_central_differences(bed):
     )[0]  # fmt: skip
     f0, a0 = 35.0, 5e-4
     value, (g_f, g_a) = forward_value_and_grad(lambda u: obj(u[0], u[1]))(jnp.array([f0, a0]))
-    assert np.isfinite(value) and np.isfinite(g_f) and np.isfinite(g_a)
+    assert np.isfinite(value)
+    _matches_central_differences(obj, (f0, a0), (g_f, g_a))
+
+
+def _matches_central_differences(obj, point, grad):
+    """``grad`` ``(dJ/df, dJ/dA)`` of ``obj(f, a)`` at ``point`` is finite and agrees with
+    central differences at two neighbouring steps of a sweep, for each parameter."""
+    f0, a0 = point
+    assert np.all(np.isfinite(np.asarray(grad, float)))
     for g, steps, shift in (
-        (float(g_f), np.logspace(-2, -6, 5), lambda h: ((f0 + h, a0), (f0 - h, a0))),
-        (float(g_a), np.logspace(-8, -11, 4), lambda h: ((f0, a0 + h), (f0, a0 - h))),
+        (float(grad[0]), np.logspace(-2, -6, 5), lambda h: ((f0 + h, a0), (f0 - h, a0))),
+        (float(grad[1]), np.logspace(-8, -11, 4), lambda h: ((f0, a0 + h), (f0, a0 - h))),
     ):
         good = []
         for h in steps:
