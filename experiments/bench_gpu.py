@@ -43,7 +43,6 @@ import jax
 jax.config.update("jax_enable_x64", True)  # float64 runs need it; float32 ones are cast
 
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import bench_step  # noqa: E402
@@ -58,8 +57,7 @@ SIZES = [10_000, 30_000, 100_000, 300_000, 1_000_000]
 def state_bytes(scene: jb.Scene, state: jb.State) -> int:
     """Bytes of every array the run carries (scene and state pytrees)."""
     leaves = jax.tree_util.tree_leaves((scene, state))
-    return int(sum(np.asarray(x).nbytes if not hasattr(x, "nbytes") else x.nbytes
-                   for x in leaves if hasattr(x, "shape")))  # fmt: skip
+    return int(sum(x.nbytes for x in leaves if hasattr(x, "nbytes")))
 
 
 def peak_bytes() -> int | None:

@@ -42,22 +42,11 @@ import numpy as np  # noqa: E402
 
 import jaxballast as jb  # noqa: E402
 from jaxballast._tune import peak_acceleration  # noqa: E402
-from jaxballast.scenes import FillSpec, fill, fill_scene  # noqa: E402
+from jaxballast.scenes import FillSpec, fill_members  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 BOUNDS = jb.TuneBounds(frequency=(20.0, 50.0), amplitude=(1e-4, 1e-3), max_peak_acceleration=3.0)
 DT = 5e-5  # s
-
-
-def beds(n_grains: int, seeds) -> list:
-    out, spec = [], FillSpec(n_grains=n_grains, seed=0)
-    for seed in seeds:
-        scene, state, box = fill_scene(dataclasses.replace(spec, seed=seed), jb.Params())
-        if seed == seeds[0]:  # every bed in the first one's box
-            spec = dataclasses.replace(spec, width=box[2] - box[0], wall_height=box[3] - box[1])
-        run = fill(scene, state, t_max=2.0, accuracy="stable")
-        out.append((run.scene, run.final))
-    return out
 
 
 def main():
@@ -74,8 +63,9 @@ def main():
         ap.error("--grains, --train, --held-out, --grid and --iterations must be >= 1")
     t0 = time.perf_counter()
     seeds = list(range(args.train + args.held_out))
-    all_beds = beds(args.grains, seeds)
-    stacked = jb.stack_members([b[0] for b in all_beds], [b[1] for b in all_beds])
+    stacked = jb.stack_members(*fill_members(  # every bed in the first one's box
+        FillSpec(n_grains=args.grains), seeds, jb.Params(), t_max=2.0, accuracy="stable"
+    ))  # fmt: skip
     take = lambda idx: jax.tree_util.tree_map(lambda a: a[np.asarray(idx)], stacked)  # noqa: E731
     train_b, held_b = take(range(args.train)), take(range(args.train, len(seeds)))
     print(f"{len(seeds)} beds settled in {time.perf_counter() - t0:.0f} s", flush=True)

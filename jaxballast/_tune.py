@@ -45,6 +45,7 @@ __all__ = [
 ]  # fmt: skip
 
 _G = 9.81  # m/s^2, for the peak acceleration only
+TUNE_MODES = ("reverse", "forward")  # how tune differentiates (its `mode`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,8 +269,9 @@ def tune(
 
     `mode` ``"reverse"`` (default): ``jax.value_and_grad`` (the solve's checkpointed adjoint,
     memory bounded in the horizon). ``"forward"``: one ``jax.jvp`` per parameter, batched
-    with ``jax.vmap`` into one program (no stored trajectory; for two parameters about as
-    costly as reverse mode); the objective's solve must then take forward mode
+    with ``jax.vmap`` into one program (no stored trajectory; cheaper for a few parameters:
+    over two, 1.3-1.4 objective evaluations against about 3 in reverse mode,
+    ``experiments/bench_gradient.py``); the objective's solve must then take forward mode
     (``compaction_objective(..., adjoint=diffrax.ForwardMode())``). Both give the same
     gradient to round-off.
 
@@ -277,7 +279,7 @@ def tune(
     value or gradient (the horizon is then too long for a meaningful gradient)."""
     if not (isinstance(n_iter, int) and n_iter >= 1):
         raise ValueError(f"tune: n_iter must be an integer >= 1; got {n_iter!r}")
-    if mode not in ("reverse", "forward"):
+    if mode not in TUNE_MODES:
         raise ValueError(f"tune: mode must be 'reverse' or 'forward'; got {mode!r}")
     f0, a0 = (float(x) for x in start)
     if not (bounds.frequency[0] <= f0 <= bounds.frequency[1]):

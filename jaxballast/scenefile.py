@@ -95,7 +95,7 @@ from ._config import Params
 from ._ensemble import stack_members
 from ._grading import Grading
 from ._timestep import DEFAULT_ACCURACY, check_accuracy, step_for
-from ._tune import TuneBounds, Tuned, compaction_objective, ensemble_objective
+from ._tune import TUNE_MODES, TuneBounds, Tuned, compaction_objective, ensemble_objective
 from ._tune import tune as _tune_vibration
 from .scenes import (
     FillSpec,
@@ -238,7 +238,7 @@ def _tune_spec(table, where: str) -> TuneSpec:
         raise SceneFileError(f"{where}: [tune] check must be true or false; got {check!r}")
     _positive(table.get("check_step", 0.05), "check_step", "-", f"{where}: [tune]")
     mode = table.get("mode", "reverse")
-    if mode not in ("reverse", "forward"):
+    if mode not in TUNE_MODES:
         raise SceneFileError(f'{where}: [tune] mode must be "reverse" or "forward"; got {mode!r}')
     seeds = table.get("seeds")
     if seeds is not None:
@@ -651,8 +651,7 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
         if seed not in filled_by_seed:
             bed = dataclasses.replace(scene_file.bed, seed=seed)
             if isinstance(bed, FillSpec):  # the box of the file's own bed: members share it
-                x0, y0, x1, y1 = scene.container
-                bed = dataclasses.replace(bed, width=x1 - x0, wall_height=y1 - y0)
+                bed = bed.in_box(scene.container)
             member = run(dataclasses.replace(only_fill, bed=bed), progress=progress)[0].run
             filled_by_seed[seed] = (member.scene, member.final)
     beds = [filled_by_seed[seed] for seed in (spec.seeds or (own,))]

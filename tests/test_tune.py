@@ -25,10 +25,12 @@ def bed():
     return run.scene, run.final
 
 
-def objective(bed):
+def objective(bed, adjoint=None):
+    """The shared objective ``J(f, a)`` on the bed (``adjoint=diffrax.ForwardMode()`` for
+    forward mode)."""
     scene, state = bed
     return lambda f, a: jb.compaction_objective(
-        scene, state, f, a, duration=DURATION, dt=DT, n_saves=10
+        scene, state, f, a, duration=DURATION, dt=DT, n_saves=10, adjoint=adjoint
     )[0]
 
 
@@ -48,8 +50,7 @@ def test_the_objectives_gradient_matches_central_differences(bed):
     _matches_central_differences(obj, (f0, a0), (g_f, g_a))
     # forward mode (one jvp per parameter, vmapped; diffrax.ForwardMode) gives the same
     # gradient: the differences above check it too
-    scene, state = bed
-    forward = _forward_objective(bed)
+    forward = objective(bed, diffrax.ForwardMode())
     v_fwd, g_fwd = forward_value_and_grad(lambda u: forward(u[0], u[1]))(jnp.array([f0, a0]))
     assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
     np.testing.assert_allclose(np.asarray(g_fwd), [float(g_f), float(g_a)], rtol=1e-8)
@@ -86,13 +87,6 @@ def _matches_central_differences(obj, point, grad):
         assert any(a and b for a, b in zip(good, good[1:], strict=False)), (g, good)
 
 
-def _forward_objective(bed):
-    scene, state = bed
-    return lambda f, a: jb.compaction_objective(
-        scene, state, f, a, duration=DURATION, dt=DT, n_saves=10, adjoint=diffrax.ForwardMode()
-    )[0]
-
-
 def test_the_objective_is_the_change_of_the_centre_of_gravity_height(bed):
     scene, state = bed
     value, sol = jb.compaction_objective(
@@ -122,7 +116,8 @@ def test_tune_keeps_every_iterate_within_the_bounds_and_the_acceleration_limit(b
     assert out.path[1].frequency != out.path[0].frequency  # it moved
     assert out.best.value == min(s.value for s in out.path)
     # forward mode takes the same first step (the same gradient, to round-off)
-    fwd = jb.tune(_forward_objective(bed), bounds, (35.0, 5e-4), n_iter=2, mode="forward")
+    forward = objective(bed, diffrax.ForwardMode())
+    fwd = jb.tune(forward, bounds, (35.0, 5e-4), n_iter=2, mode="forward")
     assert fwd.path[0].grad_norm == pytest.approx(out.path[0].grad_norm, rel=1e-8)
     assert fwd.path[1].frequency == pytest.approx(out.path[1].frequency, rel=1e-8)
 
@@ -183,15 +178,12 @@ def test_a_gradient_that_does_not_predict_the_objective_is_caught_and_replaced()
 
 
 def _ensemble_beds():
-    from jaxballast.scenes import FillSpec, fill, fill_scene
+    from jaxballast.scenes import FillSpec, fill_members
 
-    beds = []
-    for seed in (0, 1):  # one box for both: an ensemble's members share their container
-        spec = FillSpec(n_grains=6, seed=seed, width=0.3, wall_height=0.25)
-        scene, state, _ = fill_scene(spec, jb.Params(friction=0.6))
-        run = fill(scene, state, t_max=1.0, accuracy="stable")  # a bed, quickly
-        beds.append((run.scene, run.final))
-    return jb.stack_members([b[0] for b in beds], [b[1] for b in beds])
+    scenes, states = fill_members(  # seed 1 poured into seed 0's box: members share it
+        FillSpec(n_grains=6), (0, 1), jb.Params(friction=0.6), t_max=1.0, accuracy="stable"
+    )
+    return jb.stack_members(scenes, states)
 
 
 def test_the_ensemble_objective_is_the_mean_of_its_members():

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import pathlib
 import time
@@ -32,26 +31,19 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxballast as jb  # noqa: E402
-from jaxballast.scenes import FillSpec, fill, fill_scene  # noqa: E402
+from jaxballast.scenes import FillSpec, fill_members  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 F0, A0, DT = 35.0, 5e-4, 5e-5  # Hz, m, s
 
 
 def beds(n_grains: int, members: int):
-    """The settled beds of seeds 0 .. members-1, every one in the seed-0 bed's box."""
-    out, spec = [], FillSpec(n_grains=n_grains, seed=0)
-    for seed in range(members):
-        scene, state, box = fill_scene(dataclasses.replace(spec, seed=seed), jb.Params())
-        if seed == 0:
-            spec = dataclasses.replace(spec, width=box[2] - box[0], wall_height=box[3] - box[1])
-        run = fill(scene, state, t_max=2.0)
-        out.append((run.scene, run.final))
-    return jb.stack_members([b[0] for b in out], [b[1] for b in out])
+    """The settled beds of seeds 0 .. members-1, every one in the seed-0 bed's box, stacked."""
+    spec = FillSpec(n_grains=n_grains)
+    return jb.stack_members(*fill_members(spec, range(members), jb.Params(), t_max=2.0))
 
 
 def per_member(scene_b, state_b, T: float):
@@ -84,7 +76,7 @@ def main():
     rows, members = [], []
     for T in args.horizons:
         t = time.perf_counter()
-        ad, fd = per_member(scene_b, jax.tree_util.tree_map(jnp.asarray, state_b), T)
+        ad, fd = per_member(scene_b, state_b, T)
         wall = time.perf_counter() - t
         members += [dict(horizon=T, seed=i, ad=float(a), fd=float(f)) for i, (a, f)
                     in enumerate(zip(ad, fd, strict=True))]  # fmt: skip

@@ -7,6 +7,7 @@ from ._compact import compact as compact
 from ._compact import vibrated_scene as vibrated_scene
 from ._fill import FillSpec as FillSpec
 from ._fill import fill as fill
+from ._fill import fill_members as fill_members
 from ._fill import fill_scene as fill_scene
 from ._fill import place_above as place_above
 from ._fill import place_in_region as place_in_region
@@ -29,7 +30,7 @@ from ._prism import prism_polygon as prism_polygon
 from ._prism import prism_scene as prism_scene
 
 __all__ = [
-    "FillSpec", "fill_scene", "fill", "place_above", "place_in_region", "PrismSpec",
+    "FillSpec", "fill_scene", "fill", "fill_members", "place_above", "place_in_region", "PrismSpec",
     "prism_polygon", "prism_core", "prism_measure", "prism_scene", "Vibration", "Compaction",
     "compact", "vibrated_scene", "fill_in_lifts", "Lift",
     "bed_measure", "Sleeper", "Loading", "add_boundary", "sleeper_on_bed", "load_sleeper",

@@ -16,7 +16,7 @@ from .._simulate import initial_state, simulate
 from .._state import Run, Settle
 from .._timestep import DEFAULT_ACCURACY, step_for
 
-__all__ = ["FillSpec", "place_above", "place_in_region", "fill_scene", "fill"]
+__all__ = ["FillSpec", "place_above", "place_in_region", "fill_scene", "fill", "fill_members"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +49,13 @@ class FillSpec:
             raise ValueError(f"FillSpec.density must be > 0 (kg/m^2); got {self.density!r}")
         if not (0 <= self.gap < 10):
             raise ValueError(f"FillSpec.gap must be in [0, 10); got {self.gap!r}")
+
+    def in_box(self, container: tuple[float, float, float, float]) -> FillSpec:
+        """This spec with the inner box ``container`` ``(x0, y0, x1, y1)`` (m) of another bed
+        (its scene's ``container``): beds of other seeds poured into the same box, as the
+        members of an ensemble must be (:func:`jaxballast.stack_members`)."""
+        x0, y0, x1, y1 = container
+        return dataclasses.replace(self, width=x1 - x0, wall_height=y1 - y0)
 
 
 def place_above(polygons, x0: float, width: float, y0: float, gap: float, seed: int):
@@ -210,3 +217,28 @@ def fill(
         series=series and n_saves > 0, on_chunk=on_chunk, resume=resume,
         porosity_grid=porosity_grid if series and n_saves > 0 else None,
     )  # fmt: skip
+
+
+def fill_members(
+    spec: FillSpec,
+    seeds,
+    params: Params | None = None,
+    config: PhysicsConfig | None = None,
+    **fill_kwargs,
+) -> tuple[list[Scene], list]:
+    """One bed of `spec` per seed of `seeds` (>= 1), each poured by :func:`fill` (with
+    `fill_kwargs`) into the first seed's box (:meth:`FillSpec.in_box`): an ensemble's
+    members, ready for :func:`jaxballast.stack_members`. **Returns:** the settled scenes
+    and their final states, in the order of `seeds`."""
+    seeds = list(seeds)
+    if not seeds:
+        raise ValueError("fill_members: give at least one seed")
+    scenes, states = [], []
+    for seed in seeds:
+        scene, state, _ = fill_scene(dataclasses.replace(spec, seed=seed), params, config)
+        if not scenes:
+            spec = spec.in_box(scene.container)
+        run = fill(scene, state, **fill_kwargs)
+        scenes.append(run.scene)
+        states.append(run.final)
+    return scenes, states
