@@ -197,8 +197,9 @@ def _bucket(n: int) -> int:
 
 
 def max_steps_for(duration: float, dt: float) -> int:
-    """The fixed-step solve's default ``max_steps`` for `duration` and `dt` (s): the step
-    count rounded up to ``16 * 8^k``, so durations within a factor of 8 share a program."""
+    """The step count of a fixed-step solve of `duration` at `dt` (s) rounded up to ``16 *
+    8^k``: the bucket that sets its default number of reverse-mode checkpoints (and the
+    loop bound when it is passed as ``max_steps``)."""
     return _max_steps(None, duration, dt, False)
 
 
@@ -211,6 +212,37 @@ def _max_steps(max_steps, d, h, adaptive: bool) -> int:
         raise ValueError("a traced duration or dt needs an explicit (static) max_steps")
     n = max(1, round(d / h))
     return _bucket(4 * n + 16) if adaptive else _bucket(n + 1)
+
+
+# The loop bound of a fixed-step solve given no `max_steps`: it takes round(duration / dt)
+# steps and never reaches the bound, so that every duration runs the same compiled loop.
+_FIXED_BOUND = 2**30
+
+
+def _checkpoints(steps: int) -> int:
+    """The number of checkpoints diffrax's checkpointed adjoint takes by default for a loop
+    bound of `steps`: about ``sqrt(2 steps)``, the most steps for which one recomputation
+    pass suffices."""
+    return 1 if steps == 1 else math.floor(-1.5 + math.sqrt(2 * steps + 0.25)) + 1
+
+
+def _loop(max_steps, d, h, adaptive: bool, adjoint):
+    """The static loop bound and adjoint of a run. A fixed-step run without `max_steps`
+    under the checkpointed adjoint (the default) or forward mode is bounded by
+    :data:`_FIXED_BOUND`, with the checkpoints its step-count bucket would have had: its
+    run (the primal program does not hold the checkpoint count) is the same program for
+    every duration, and reverse mode keeps the memory it had. Otherwise the bound is
+    :func:`_max_steps`."""
+    steps = _max_steps(max_steps, d, h, adaptive)
+    if max_steps is not None or adaptive:
+        return steps, adjoint
+    if adjoint is None or (
+        isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is None
+    ):
+        return _FIXED_BOUND, diffrax.RecursiveCheckpointAdjoint(checkpoints=_checkpoints(steps))
+    if isinstance(adjoint, diffrax.ForwardMode):
+        return _FIXED_BOUND, adjoint
+    return steps, adjoint  # another adjoint may size its buffers by the bound
 
 
 # --------------------------------------------------------------------------------------------
@@ -265,8 +297,14 @@ def solve(
     - `stepsize_controller`: default ``diffrax.ConstantStepSize()`` for the grain solvers.
     - `dt0`: the adaptive controller's first step (default `dt`; ``None`` lets diffrax
       choose).
-    - `max_steps` (static): steps allowed, accepted and rejected; default the number of
-      steps (four times that for an adaptive controller) rounded up to ``16 * 8^k``.
+    - `max_steps` (static): steps allowed, accepted and rejected. Default: for an adaptive
+      controller four times the number of steps rounded up to ``16 * 8^k``; for a fixed step
+      no bound that the run could reach, so that every duration lowers to the same run
+      program. Only the default checkpointed adjoint's checkpoint count (about ``sqrt(2
+      B)`` for the step count rounded up to ``B = 16 * 8^k``) follows the duration: it
+      sets reverse-mode memory, is not part of the run, and a new one re-traces it (its
+      compilation is then loaded from JAX's persistent compilation cache when one is set
+      and the program holds no host callback).
     - `allow_unstable`: let the explicit scheme run above :func:`stable_step` (refused with
       :class:`SimulationError` otherwise, when `dt` and the parameters are concrete: there
       it ejects grains without producing a non-finite number).
@@ -279,7 +317,8 @@ def solve(
         scene, state, duration, dt, solver, n_saves, series, stepsize_controller, dt0,
         allow_unstable, porosity_grid,
     )  # fmt: skip
-    steps = _max_steps(max_steps, run.duration, run.dt, run.adaptive)
+    bound, adjoint = _loop(max_steps, run.duration, run.dt, run.adaptive, adjoint)
+    meter = max(1, _max_steps(max_steps, run.duration, run.dt, run.adaptive) // 200)
     dtype = jnp.asarray(state.q).dtype
     step = jnp.asarray(run.step, dtype)
     state = _begin(run.solver, scene, state, step)
@@ -290,8 +329,9 @@ def solve(
     return _solve(
         scene, state, duration, step, run.first_step(dtype), ts, solver=run.solver,
         n_saves=n_saves, series=series, n_columns=run.n_columns, grid=run.grid, settle=settle,
-        controller=run.controller, max_steps=steps, adjoint=adjoint, progress=progress,
-        adaptive=run.adaptive, t_origin=jnp.asarray(state.t, dtype),
+        controller=run.controller, max_steps=bound, adjoint=adjoint,
+        progress=meter if progress else 0, adaptive=run.adaptive,
+        t_origin=jnp.asarray(state.t, dtype),
     )  # fmt: skip
 
 
@@ -419,8 +459,8 @@ def _solve(
             subs.append(diffrax.SubSaveAt(ts=save_ts, fn=fn))
     saveat = diffrax.SaveAt(subs=subs, solver_state=grain)
     meter = diffrax.NoProgressMeter()
-    if progress:
-        meter = diffrax.TqdmProgressMeter(refresh_steps=max(1, max_steps // 200))
+    if progress:  # the bar's refresh interval in steps (0: no bar)
+        meter = diffrax.TqdmProgressMeter(refresh_steps=progress)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field),
         solver,
@@ -726,7 +766,7 @@ def simulate(
         raise ValueError(f"max_retries must be an integer >= 0; got {max_retries!r}")
     n_total = max(1, round(d / h))
     k = _chunk(scene, chunk_steps)
-    steps = _max_steps(max_steps, k * h, h, run.adaptive)  # one program for any duration
+    steps, adjoint = _loop(max_steps, k * h, h, run.adaptive, None)  # any duration: one
     dtype = jnp.asarray(state.q).dtype
     t0 = float(state.t)
     grid = np.asarray(save_times(jnp.asarray(t0, dtype), jnp.asarray(h, dtype), n_total, n_saves))
@@ -757,7 +797,7 @@ def simulate(
                     solver=run.solver, n_saves=n_saves, series=series,
                     n_columns=run.n_columns, grid=run.grid, settle=settle,
                     controller=run.controller,
-                    max_steps=steps, adjoint=None, progress=False, adaptive=run.adaptive,
+                    max_steps=steps, adjoint=adjoint, progress=0, adaptive=run.adaptive,
                     t_origin=jnp.asarray(t0, dtype),
                 )  # fmt: skip
                 jax.block_until_ready(sol.final.q)
@@ -879,12 +919,15 @@ def _merge(pieces, grid, n_saves: int, series: bool) -> Solution:
     owner, found = np.argmax(holds, axis=0), np.any(holds, axis=0)
     saves = np.arange(n_saves)
 
-    def gather(get):
-        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *(get(p[2]) for p in pieces))
+    def gather(get):  # on the host: a device program per leaf shape would cost more
+        stacked = jax.tree_util.tree_map(
+            lambda *a: np.stack([np.asarray(x) for x in a]), *(get(p[2]) for p in pieces)
+        )
 
         def pick(a):  # (chunks, T, ...) -> (T, ...), inf where no chunk reached the save
             keep = found.reshape((-1,) + (1,) * (a.ndim - 2))
-            return jnp.where(keep, a[owner, saves], jnp.inf)
+            dtype = jnp.result_type(a.dtype, np.inf)  # as jnp.where(keep, a, inf) promotes
+            return jnp.asarray(np.where(keep, a[owner, saves], np.inf).astype(dtype))
 
         return jax.tree_util.tree_map(pick, stacked)
 

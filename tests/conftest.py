@@ -26,6 +26,15 @@ if os.environ.get("JAXBALLAST_TEST_XLA_DEFAULTS", "0") != "1" and _FAST_COMPILE 
 ):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
 
+# Equinox's runtime checks inside diffrax's solve (e.g. "dt0 has the sign of t1 - t0", "the
+# save times lie in [t0, t1]") raise through a host callback, and JAX writes no program with a
+# host callback to the persistent cache, so no run program was ever cached. Our entry points
+# check those arguments before any work (tests show their errors); "nan" makes a failed check
+# return NaN instead, and the run programs can then be shared through the cache.
+# JAXBALLAST_TEST_EQX_RAISE=1 keeps equinox's default.
+if os.environ.get("JAXBALLAST_TEST_EQX_RAISE", "0") != "1":
+    os.environ.setdefault("EQX_ON_ERROR", "nan")
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)

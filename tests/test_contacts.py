@@ -1,11 +1,22 @@
 """Contact bookkeeping: the fast compaction and capacity growth."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxballast as jb
 from jaxballast._contacts import _nonzero
+
+
+def _want(flags, size):
+    """The oracle: numpy's flat indices of the True entries, the first ``size`` of them,
+    padded with ``flags.size``."""
+    hit = np.flatnonzero(np.asarray(flags))[:size]
+    return np.concatenate([hit, np.full(size - hit.size, flags.size)])
+
+
+_jit_nonzero = jax.jit(_nonzero, static_argnums=1)  # one program per shape, not per op
 
 
 @pytest.mark.parametrize(
@@ -19,14 +30,15 @@ from jaxballast._contacts import _nonzero
         (64, 0.0, 5),
     ],
 )
-def test_packed_nonzero_equals_jnp_nonzero(n, density, size):
+def test_packed_nonzero_equals_numpys_flat_nonzero(n, density, size):
     rng = np.random.default_rng(n + size)
-    flags = jnp.asarray(rng.random(n) < density)
-    want = jnp.nonzero(flags, size=size, fill_value=n)[0]
-    np.testing.assert_array_equal(_nonzero(flags, size), want)
+    flags = rng.random(n) < density
+    np.testing.assert_array_equal(_jit_nonzero(jnp.asarray(flags), size), _want(flags, size))
+    if n == 37:  # once outside jit too, against jnp.nonzero
+        want = jnp.nonzero(flags, size=size, fill_value=n)[0]
+        np.testing.assert_array_equal(_nonzero(jnp.asarray(flags), size), want)
     two_d = flags[: (n // 2) * 2].reshape(2, -1) if n > 1 else flags.reshape(1, 1)
-    want2 = jnp.nonzero(two_d.reshape(-1), size=size, fill_value=two_d.size)[0]
-    np.testing.assert_array_equal(_nonzero(two_d, size), want2)
+    np.testing.assert_array_equal(_jit_nonzero(jnp.asarray(two_d), size), _want(two_d, size))
 
 
 def test_capacity_grows_what_overflowed_and_scales_what_it_truncated():

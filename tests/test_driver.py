@@ -71,8 +71,33 @@ def test_a_new_duration_reuses_the_compiled_program():
     scene, state = drop()
     jb.solve(scene, state, 0.010, DT)  # warm
     with count_compiles() as compiles:
-        a = jb.solve(scene, state, 0.012, DT)  # 120 steps: the same max_steps bucket
+        a = jb.solve(scene, state, 0.012, DT)  # 120 steps: the same checkpoint bucket
     assert compiles == [] and float(a.final.t) == pytest.approx(0.012, abs=1e-15)
+
+
+def test_any_duration_runs_the_same_loop_and_gradients_keep_their_checkpoints(monkeypatch):
+    """A fixed-step run is bounded by no step count it could reach: the runs of 100 and of
+    10^4 steps lower to the same program (only the checkpoint count of the adjoint, which
+    the run does not hold, follows the bucket), and simulate's chunks too."""
+    scene, state = drop()
+    seen = []
+    solve = _simulate._solve
+    spy = lambda *a, **k: seen.append((a, k)) or solve(*a, **k)
+    monkeypatch.setattr(_simulate, "_solve", spy)
+    jb.solve(scene, state, 0.010, DT)
+    jb.solve(scene, state, 1.0, DT, n_saves=0)
+    jb.simulate(scene, state, 0.010, DT, check_energy=False)
+    (a1, k1), (a2, k2), (a3, k3) = seen
+    assert k1["max_steps"] == k2["max_steps"] == k3["max_steps"] == _simulate._FIXED_BOUND
+    points = [k["adjoint"].checkpoints for k in (k1, k2)]
+    assert points == [_simulate._checkpoints(128), _simulate._checkpoints(65536)]
+    assert _simulate.max_steps_for(1.0, DT) == 65536 and points[1] > points[0]
+    text = lambda a, k: solve.lower(*a, **k).as_text()
+    assert text(a1, k1) == text(a2, dict(k2, adjoint=k1["adjoint"]))  # the same run
+    assert text(a1, k1) == text(a2, k2)  # the checkpoint count is not in the run
+    # an explicit max_steps is the bound, as given
+    jb.solve(scene, state, 0.010, DT, max_steps=128)
+    assert seen[-1][1]["max_steps"] == 128
 
 
 def test_memory_does_not_grow_with_the_number_of_steps():

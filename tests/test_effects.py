@@ -12,6 +12,7 @@ import functools
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -68,7 +69,9 @@ def step_jaxpr(solver="explicit", **config) -> jcore.Jaxpr:
     if solver == "explicit":
         closed = eqx.filter_make_jaxpr(_step)(scene, state.t, y, state.contacts)
     elif solver == "park":
-        park = jb.park_state(scene, state, DT).contacts
+        # a stand-in Park state of the right structure (its values do not enter a trace)
+        shape = eqx.filter_eval_shape(jb.park_state, scene, state, DT).contacts
+        park = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
         step = lambda sc, t, y, st: jb.Park().step(None, t, t + DT, y, sc, st, False)[0]
         closed = eqx.filter_make_jaxpr(step)(scene, state.t, y, park)
     else:

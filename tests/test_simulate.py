@@ -70,11 +70,14 @@ def spectators(n):
 
 
 def run(scene, state, n_steps, *, n_saves=0, settle=None):
-    """``jb.solve`` called exactly as ``jb.simulate`` calls it (one compile cache entry)."""
+    """``jb.solve`` called as ``jb.simulate`` calls it (the same run program), with the
+    loop bound and checkpoints a concrete duration would get (traced under ``jax.grad``)."""
     dt = jnp.asarray(DT, state.q.dtype)
+    points = _simulate._checkpoints(_simulate.max_steps_for(n_steps * DT, DT))
     return jb.solve(
         scene, state, n_steps * dt, dt, n_saves=n_saves, settle=settle, solver=None,
-        progress=False, max_steps=_simulate._bucket(n_steps + 1),
+        progress=False, max_steps=_simulate._FIXED_BOUND,
+        adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=points),
     )  # fmt: skip
 
 
@@ -143,7 +146,7 @@ def _height(scene, q0, theta, adjoint=None, n_saves=0):
     if adjoint is None:
         return run(scene, state, N, n_saves=n_saves)
     dt = jnp.asarray(DT, q0.dtype)
-    return jb.solve(scene, state, N * dt, dt, adjoint=adjoint, max_steps=_simulate._bucket(N + 1))
+    return jb.solve(scene, state, N * dt, dt, adjoint=adjoint, max_steps=_simulate._FIXED_BOUND)
 
 
 @eqx.filter_jit
