@@ -25,6 +25,7 @@ from ._geometry import Shapes
 from ._scene import Scene
 from ._simulate import initial_state, max_steps_for, solve, stable_step
 from ._state import HARD, Settle, SimulationError, Solution, State, Status
+from .metrics import bed_columns
 
 __all__ = ["Ensemble", "ensemble", "stack_members"]
 
@@ -62,7 +63,9 @@ def ensemble(
     - `dt` (s): one step for all; default the smallest :func:`~jaxballast.stable_step` of
       the members.
     - `n_saves`, `series`, `settle`: as for :func:`~jaxballast.solve` (a settled member
-      stops on its own; the batch runs until the last one does).
+      stops on its own; the batch runs until the last one does). The series' bed height
+      and porosity of every member are measured on the columns of the first member's
+      :func:`~jaxballast.metrics.bed_columns` (the members share a box).
     - `devices`: shard the batch over these devices, which must divide it (default: all
       local devices when there are several and they divide the batch; one otherwise).
 
@@ -82,6 +85,8 @@ def ensemble(
             f"ensemble: {len(devices)} devices do not divide the {len(scenes)} members"
         )
     _check_alike(scenes)
+    # every member's bed height on the same columns: the first member's (they share a box)
+    columns = bed_columns(scenes[0]) if series and scenes[0].container is not None else None
     dt = float(min(float(stable_step(s)) for s in scenes)) if dt is None else float(dt)
     capacity = _largest([s.capacity for s in scenes])
     width = max(s.shapes.max_vertices for s in scenes)
@@ -91,7 +96,7 @@ def ensemble(
         scene_b = _stack([m[0] for m in members])
         state_b = _stack([m[1] for m in members])
         scene_b, state_b = _place(scene_b, state_b, len(members), devices)
-        sol = _batched(scene_b, state_b, duration, dt, n_saves, series, settle)
+        sol = _batched(scene_b, state_b, duration, dt, n_saves, series, settle, columns)
         status = np.asarray(sol.status)
         if np.any(status & Status.OVERFLOW):
             if retries >= max_retries:
@@ -133,18 +138,18 @@ def stack_members(scenes: Sequence[Scene], states: Sequence[State]) -> tuple[Sce
 
 
 @eqx.filter_jit
-def _run_all(scene_b, state_b, duration, dt, n_saves, series, settle, max_steps):
+def _run_all(scene_b, state_b, duration, dt, n_saves, series, settle, max_steps, columns):
     def run(sc, st):
         return solve(sc, st, duration, dt, n_saves=n_saves, series=series, settle=settle,
-                     max_steps=max_steps)  # fmt: skip
+                     max_steps=max_steps, bed_columns=columns)  # fmt: skip
 
     return jax.vmap(run)(scene_b, state_b)
 
 
-def _batched(scene_b, state_b, duration, dt, n_saves, series, settle) -> Solution:
+def _batched(scene_b, state_b, duration, dt, n_saves, series, settle, columns) -> Solution:
     dtype = state_b.q.dtype
     return _run_all(scene_b, state_b, jnp.asarray(duration, dtype), jnp.asarray(dt, dtype),
-                    n_saves, series, settle, max_steps_for(duration, dt))  # fmt: skip
+                    n_saves, series, settle, max_steps_for(duration, dt), columns)  # fmt: skip
 
 
 def _check_alike(scenes: Sequence[Scene]):

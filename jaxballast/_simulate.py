@@ -266,6 +266,7 @@ def solve(
     progress: bool = False,
     allow_unstable: bool = False,
     porosity_grid: tuple[int, int] | None = None,
+    bed_columns: int | None = None,
 ) -> Solution:
     """Integrate ``duration`` seconds from ``state``. Pure and jit-compiled: ``jax.vmap``
     it over batches of scenes and states, differentiate it with ``jax.grad`` (checkpointed
@@ -292,6 +293,10 @@ def solve(
     - `porosity_grid` (static): ``(ny, nx)`` windows: with `series` and a container, also
       save ``local_porosity`` ``(n_saves, ny, nx)``, the porosity of each window of the bed
       region at that time (row 0 at the bottom; NaN while the bed is lower than a grain).
+    - `bed_columns` (static): with `series` and a container, the number of columns over
+      which the bed height is measured; default :func:`jaxballast.metrics.bed_columns`
+      (the container's width over the mean grain size), which needs concrete shapes: give
+      it when the scene is traced (e.g. under ``jax.vmap`` over scenes).
     - `settle`: stop once the kinetic energy is below :attr:`Settle.kinetic_energy`, at
       least :attr:`Settle.min_time` after ``t0``.
     - `stepsize_controller`: default ``diffrax.ConstantStepSize()`` for the grain solvers.
@@ -315,7 +320,7 @@ def solve(
     """
     run = _prepare(
         scene, state, duration, dt, solver, n_saves, series, stepsize_controller, dt0,
-        allow_unstable, porosity_grid,
+        allow_unstable, porosity_grid, bed_columns,
     )  # fmt: skip
     bound, adjoint = _loop(max_steps, run.duration, run.dt, run.adaptive, adjoint)
     meter = max(1, _max_steps(max_steps, run.duration, run.dt, run.adaptive) // 200)
@@ -367,6 +372,7 @@ def _prepare(
     dt0,
     allow_unstable,
     porosity_grid=None,
+    bed_columns=None,
 ) -> _Prepared:
     """The checks and defaults :func:`solve` and :func:`simulate` share (concrete values
     are checked; traced ones pass)."""
@@ -385,9 +391,13 @@ def _prepare(
     if controller is None and not isinstance(solver, GrainSolver):
         controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
     adaptive = controller is not None and not isinstance(controller, diffrax.ConstantStepSize)
+    if bed_columns is not None and not (
+        isinstance(bed_columns, int) and not isinstance(bed_columns, bool) and bed_columns >= 1
+    ):
+        raise ValueError(f"bed_columns must be an integer >= 1 or None; got {bed_columns!r}")
     n_columns = None
     if series and getattr(scene, "container", None) is not None:
-        n_columns = _m.bed_columns(scene)
+        n_columns = _m.bed_columns(scene) if bed_columns is None else bed_columns
     grid = _check_grid(porosity_grid)
     if grid is not None and n_columns is None:
         raise ValueError(

@@ -71,8 +71,11 @@ def bed_columns(scene) -> int:
     x0, _, x1, _ = container(scene)
     try:
         d = float(np.asarray(mean_grain_size(scene)))
-    except jax.errors.ConcretizationTypeError as err:
-        raise ValueError("bed_columns needs concrete shapes; pass n_columns") from err
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError) as err:
+        raise ValueError(
+            "bed_columns needs concrete shapes (not traced, e.g. under jax.vmap over scenes); "
+            "pass the number of columns (solve's bed_columns, a metric's n_columns)"
+        ) from err
     return max(1, int(round((x1 - x0) / d)))
 
 

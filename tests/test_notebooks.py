@@ -4,6 +4,8 @@ import re
 import runpy
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 import jaxballast as jb
@@ -20,6 +22,72 @@ def test_quickstart_smoke(tmp_path, monkeypatch, capsys):
     assert (tmp_path / "grains.png").stat().st_size > 0
     scene, state = jb.load(tmp_path / "state.npz")
     assert scene.n_grains == 4
+
+
+def _run_notebook(name, tmp_path, monkeypatch) -> dict:
+    """Run ``notebooks/<name>.py`` tiny (``JAXBALLAST_SMOKE=1``) into `tmp_path`; its
+    namespace."""
+    monkeypatch.setenv("JAXBALLAST_SMOKE", "1")
+    monkeypatch.setenv("JAXBALLAST_OUT", str(tmp_path))
+    ns = runpy.run_path(str(ROOT / "notebooks" / f"{name}.py"), run_name="__main__")
+    assert ns["SMOKE"]
+    return ns
+
+
+def _pictures(folder, *names):
+    for name in names:
+        head = (folder / name).read_bytes()[:8]
+        assert head[:6] == b"GIF89a" if name.endswith(".gif") else head == b"\x89PNG\r\n\x1a\n"
+
+
+def test_compaction_notebook_runs_a_shipped_scene(tmp_path, monkeypatch, capsys):
+    ns = _run_notebook("compaction", tmp_path, monkeypatch)
+    assert ns["SCENE"].name == "box_compaction_vertical.toml"
+    assert [r.kind for r in ns["results"]] == ["fill", "compact"]
+    compaction = ns["compaction"].metrics
+    assert np.isfinite(compaction["settlement"]) and 0.0 < compaction["porosity"] < 1.0
+    # the series shown are the stages' own, in time order, and end at the compaction's end
+    t = ns["t"]
+    assert np.all(np.diff(t) > 0) and t[-1] == pytest.approx(compaction["t_end"], abs=1e-9)
+    assert "porosity of the bed region" in capsys.readouterr().out
+    _pictures(tmp_path, "series.png", "before.png", "after.png", "porosity_map_before.png",
+              "porosity_map_after.png", "compaction.gif")  # fmt: skip
+
+
+def test_tuning_notebook_tunes_beside_a_grid(tmp_path, monkeypatch, capsys):
+    ns = _run_notebook("tuning", tmp_path, monkeypatch)
+    bounds, grid, tuned = ns["BOUNDS"], ns["grid"], ns["tuned"]
+    assert len(tuned.path) == ns["ITERATIONS"] and np.all(np.isfinite(grid[:, 2]))
+    for f, a, _ in grid:  # the grid keeps to the machine's limits, as the iterates do
+        assert a <= float(bounds.amplitude_limit(f)) * (1 + 1e-9)
+    for step in tuned.path:
+        assert step.peak_acceleration <= 3.0 + 1e-9 and step.source in ("ad", "fd")
+    assert ns["best_grid"][2] == grid[:, 2].min() and tuned.best.value == ns["best"].value
+    assert np.isfinite(ns["ratio"]) or np.isnan(ns["ratio"])
+    out = capsys.readouterr().out
+    assert "gradient check ratio" in out and "grid" in out and "tune" in out
+    _pictures(tmp_path, "tuning.png")
+
+
+def test_ensembles_notebook_shows_the_spread_and_the_throughput(tmp_path, monkeypatch):
+    ns = _run_notebook("ensembles", tmp_path, monkeypatch)
+    ens, members = ns["ens"], ns["MEMBERS"]
+    porosity = ns["porosity"]
+    assert porosity.shape == (members, ns["N_SAVES"]) and np.all(np.isfinite(porosity[:, -1]))
+    # a member's saved porosity is the porosity of its bed region measured on the columns
+    # the ensemble uses for all (the first member's)
+    columns = jb.metrics.bed_columns(ns["scenes"][0])
+    for i in range(members):
+        scene = ns["member"](i)  # the notebook's own: the member as the ensemble padded it
+        final = ens.member(i).final
+        region = jb.metrics.bed_region(scene, final, n_columns=columns)
+        want = float(jb.metrics.porosity(scene, final, region))
+        assert porosity[i, -1] == pytest.approx(want, rel=1e-9)
+    # under vmap the column count cannot be found from traced shapes: a clear error
+    with pytest.raises(ValueError, match="bed_columns needs concrete shapes"):
+        jax.vmap(jb.metrics.bed_columns)(ens.scene)
+    assert set(ns["timings"]) == {"loop of single runs", "one ensemble"}
+    _pictures(tmp_path, "porosity_spread.png")
 
 
 def _readme_example() -> str:
