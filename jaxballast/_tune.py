@@ -122,17 +122,21 @@ def compaction_objective(
     duration: float,
     dt: float,
     bodies: Sequence[int] = (0,),
-    direction: tuple[float, float] = (0.0, 1.0),
+    direction=(0.0, 1.0),
     ramp: float = 0.0,
     window: float = 0.25,
     n_saves: int = 20,
     adjoint=None,
     solver=None,
+    phase=0.0,
 ):
-    """``J`` (m, module docstring) for a vibration of ``frequency`` (Hz) and ``amplitude``
-    (m; both may be traced) of the boundary bodies `bodies` along `direction` (a unit vector
-    ``(x, y)``), from ``state`` for `duration` s at step `dt`, `ramp` s up and down,
-    averaged over the saves in the last `window` (a fraction in (0, 1]) of `n_saves`.
+    """``J`` (m, module docstring) for a vibration of ``frequency`` (Hz), ``amplitude`` (m)
+    and ``phase`` (rad: ``A sin(2 pi f (t - t0) + phase)``) of the boundary bodies `bodies`
+    along `direction` (a unit vector ``(x, y)``), from ``state`` for `duration` s at step
+    `dt`, `ramp` s up and down, averaged over the saves in the last `window` (a fraction in
+    (0, 1]) of `n_saves`. The frequency, amplitude, phase and direction may be traced (a
+    traced direction is normalised; a concrete one must be a unit vector): the objective
+    is differentiable in each.
     Differentiable with ``jax.grad`` (checkpointed adjoint) and ``jax.jvp`` (pass
     ``adjoint=diffrax.ForwardMode()``), through the explicit scheme (default) or any
     `solver` :func:`jaxballast.solve` takes (e.g. ``jaxballast.Park()``). Returns
@@ -141,11 +145,17 @@ def compaction_objective(
         raise ValueError(f"compaction_objective: window must be in (0, 1]; got {window!r}")
     if not (isinstance(n_saves, int) and n_saves >= 1):
         raise ValueError(f"compaction_objective: n_saves must be an integer >= 1; got {n_saves!r}")
-    d = np.asarray(direction, float)
-    if d.shape != (2,) or not math.isclose(float(np.hypot(*d)), 1.0, rel_tol=1e-9):
-        raise ValueError(
-            f"compaction_objective: direction must be a unit vector; got {direction!r}"
-        )
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(direction)):
+        d = jnp.asarray(direction)
+        if d.shape != (2,):
+            raise ValueError(f"compaction_objective: direction must be (2,); got {d.shape}")
+        d = d / jnp.sqrt(jnp.sum(d * d))
+    else:
+        d = np.asarray(direction, float)
+        if d.shape != (2,) or not math.isclose(float(np.hypot(*d)), 1.0, rel_tol=1e-9):
+            raise ValueError(
+                f"compaction_objective: direction must be a unit vector; got {direction!r}"
+            )
     nb = scene.n_boundaries
     if not bodies or max(bodies) >= nb or min(bodies) < 0:
         raise ValueError(f"compaction_objective: bodies must be boundary indices < {nb}")
@@ -153,8 +163,9 @@ def compaction_objective(
     rows = np.asarray(bodies)
     amp = jnp.zeros((nb, 3)).at[rows, :2].set(amplitude * jnp.asarray(d))
     freq = jnp.zeros(nb).at[rows].set(frequency)
+    phases = jnp.zeros(nb).at[rows].set(phase)  # per body, both axes
     shaken = scene.with_motion(
-        amplitude=amp, frequency=freq, t_start=t0, t_end=t0 + duration, ramp=ramp
+        amplitude=amp, frequency=freq, phase=phases, t_start=t0, t_end=t0 + duration, ramp=ramp
     )
     sol = solve(shaken, state, duration, dt, n_saves=n_saves, adjoint=adjoint, solver=solver)
     mass = scene.shapes.mass[: scene.n_grains]

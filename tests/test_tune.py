@@ -56,19 +56,69 @@ def test_the_objectives_gradient_matches_central_differences(bed):
     np.testing.assert_allclose(np.asarray(g_fwd), [float(g_f), float(g_a)], rtol=1e-8)
 
 
+def test_the_gradients_in_phase_and_direction_match_central_differences(bed):
+    """The vibration's phase (rad) and its direction, as the angle ``theta`` from the
+    horizontal (``direction = (cos theta, sin theta)``, traced), in reverse and in forward
+    mode, against central differences in float64 (two neighbouring steps of a sweep agree)."""
+    scene, state = bed
+    f0, a0 = 35.0, 5e-4
+
+    def obj(phase, theta, adjoint=None):
+        direction = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+        return jb.compaction_objective(
+            scene, state, f0, a0, duration=DURATION, dt=DT, n_saves=10, adjoint=adjoint,
+            phase=phase, direction=direction,
+        )[0]  # fmt: skip
+
+    p0, th0 = 0.3, 1.3  # rad: a shifted start, 16 degrees off the vertical
+    value, grad = jax.value_and_grad(obj, argnums=(0, 1))(p0, th0)
+    assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(grad, float)))
+    for g, shift in (
+        (float(grad[0]), lambda h: ((p0 + h, th0), (p0 - h, th0))),
+        (float(grad[1]), lambda h: ((p0, th0 + h), (p0, th0 - h))),
+    ):
+        good = []
+        for h in np.logspace(-3, -7, 5):
+            up, down = shift(h)
+            good.append(_agrees((float(obj(*up)) - float(obj(*down))) / (2 * h), g))
+        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (g, good)
+    forward = lambda u: obj(u[0], u[1], diffrax.ForwardMode())  # noqa: E731
+    v_fwd, g_fwd = forward_value_and_grad(forward)(jnp.array([p0, th0]))
+    assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(grad, float), rtol=1e-8)
+    # a concrete direction must be a unit vector; a traced one is normalised
+    with pytest.raises(ValueError, match="direction must be a unit vector"):
+        jb.compaction_objective(scene, state, f0, a0, duration=DURATION, dt=DT,
+                                direction=(0.0, 2.0))  # fmt: skip
+
+
 @pytest.mark.slow  # CI: Park's gradients against differences (tests/test_park_gradients.py)
 def test_the_objectives_gradient_through_park_matches_central_differences(bed):
-    """Forward mode through the implicit solver (Park, at twice the explicit step) for both
-    vibration parameters, against central differences on a plateau of steps."""
+    """Forward mode through the implicit solver (Park, at twice the explicit step) for the
+    frequency, amplitude, phase and direction (angle from the horizontal) of the vibration,
+    against central differences on a plateau of steps."""
     scene, state = bed
-    obj = lambda f, a: jb.compaction_objective(
-        scene, state, f, a, duration=0.02, dt=2 * DT, n_saves=10, solver=jb.Park(),
-        adjoint=diffrax.ForwardMode(),
-    )[0]  # fmt: skip
-    f0, a0 = 35.0, 5e-4
-    value, (g_f, g_a) = forward_value_and_grad(lambda u: obj(u[0], u[1]))(jnp.array([f0, a0]))
+
+    def obj(f, a, phase=0.0, theta=0.5 * math.pi):
+        direction = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+        return jb.compaction_objective(
+            scene, state, f, a, duration=0.02, dt=2 * DT, n_saves=10, solver=jb.Park(),
+            adjoint=diffrax.ForwardMode(), phase=phase, direction=direction,
+        )[0]  # fmt: skip
+
+    f0, a0, p0, th0 = 35.0, 5e-4, 0.3, 1.3
+    u0 = jnp.array([f0, a0, p0, th0])
+    value, grad = forward_value_and_grad(lambda u: obj(*u))(u0)
     assert np.isfinite(value)
-    _matches_central_differences(obj, (f0, a0), (g_f, g_a))
+    _matches_central_differences(lambda f, a: obj(f, a, p0, th0), (f0, a0), grad[:2])
+    for i in (2, 3):  # phase and direction
+        good = []
+        for h in np.logspace(-3, -7, 5):
+            e = np.zeros(4)
+            e[i] = h
+            fd = (float(obj(*(u0 + e))) - float(obj(*(u0 - e)))) / (2 * h)
+            good.append(_agrees(fd, float(grad[i])))
+        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (i, grad, good)
 
 
 def _matches_central_differences(obj, point, grad):
