@@ -66,8 +66,15 @@ def ensemble(
       stops on its own; the batch runs until the last one does). The series' bed height
       and porosity of every member are measured on the columns of the first member's
       :func:`~jaxballast.metrics.bed_columns` (the members share a box).
-    - `devices`: shard the batch over these devices, which must divide it (default: all
-      local devices when there are several and they divide the batch; one otherwise).
+    - `devices`: shard the batch over these devices, which must divide it (default: every
+      device of the job, ``jax.devices()``, when there are several and they divide the
+      batch; one otherwise).
+
+    **Several processes** (``jax.distributed.initialize`` called first, e.g. one process per
+    machine; on CPUs with ``jax.config.update("jax_cpu_collectives_implementation",
+    "gloo")`` before it): every process calls ``ensemble`` with the same members, each runs
+    the members whose shard lies on its own devices, and every process gets the whole
+    result.
 
     Members must share their bodies and static configuration (an error names what differs).
     States whose scene had to be padded or resized start from their poses and velocities
@@ -95,8 +102,8 @@ def ensemble(
         members = [_fit(s, st, width, capacity) for s, st in zip(scenes, states, strict=True)]
         scene_b = _stack([m[0] for m in members])
         state_b = _stack([m[1] for m in members])
-        scene_b, state_b = _place(scene_b, state_b, len(members), devices)
-        sol = _batched(scene_b, state_b, duration, dt, n_saves, series, settle, columns)
+        placed = _place(scene_b, state_b, len(members), devices)
+        sol = _gathered(_batched(*placed, duration, dt, n_saves, series, settle, columns))
         status = np.asarray(sol.status)
         if np.any(status & Status.OVERFLOW):
             if retries >= max_retries:
@@ -217,14 +224,34 @@ def _stack(trees):
 
 
 def _place(scene_b, state_b, n: int, devices):
-    """Shard the batch axis over `devices` (default: every local device, when there are
-    several and they divide the batch)."""
-    devices = list(jax.local_devices()) if devices is None else list(devices)
+    """Shard the batch axis over `devices` (default: every device of the job, when there
+    are several and they divide the batch). Devices of other processes get their shards
+    from those processes (each holds the whole batch: the same members everywhere)."""
+    devices = list(jax.devices()) if devices is None else list(devices)
     if len(devices) <= 1 or n % len(devices):  # one device runs the whole batch
         return scene_b, state_b
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     mesh = Mesh(np.array(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    put = lambda a: jax.device_put(a, sharding) if isinstance(a, jax.Array) else a  # noqa: E731
-    return jax.tree_util.tree_map(put, scene_b), jax.tree_util.tree_map(put, state_b)
+    here = jax.process_index()
+    if all(d.process_index == here for d in devices):
+        put = lambda a: jax.device_put(a, sharding)  # noqa: E731
+    else:  # a global array: this process's shards from its copy of the batch
+        put = lambda a: jax.make_array_from_callback(  # noqa: E731
+            a.shape, sharding, lambda index: np.asarray(a)[index]
+        )
+    put_array = lambda a: put(a) if isinstance(a, jax.Array) else a  # noqa: E731
+    return jax.tree_util.tree_map(put_array, scene_b), jax.tree_util.tree_map(put_array, state_b)
+
+
+def _gathered(sol: Solution) -> Solution:
+    """`sol` with every array whole on this process (a batch sharded over several processes
+    is gathered from all of them; otherwise `sol` as it is)."""
+    arrays = [a for a in jax.tree_util.tree_leaves(sol) if isinstance(a, jax.Array)]
+    if all(a.is_fully_addressable for a in arrays):
+        return sol
+    from jax.experimental import multihost_utils
+
+    whole = multihost_utils.process_allgather(sol, tiled=True)
+    return jax.tree_util.tree_map(jnp.asarray, whole)

@@ -99,3 +99,63 @@ def test_an_ensemble_sharded_over_two_devices_equals_one_device():
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2
     np.testing.assert_allclose(np.array(out["q"]), np.asarray(here.solution.q), atol=1e-12)
+
+
+_PROCESS = r"""
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU collectives across processes
+port, pid = sys.argv[1], int(sys.argv[2])
+jax.distributed.initialize(f"localhost:{port}", num_processes=2, process_id=pid)
+sys.path.insert(0, sys.argv[3])
+import numpy as np
+import jaxballast as jb
+from test_ensemble import DT, SAVES, T, _members
+
+assert jax.process_count() == 2 and len(jax.devices()) == 2 and len(jax.local_devices()) == 1
+scenes, states = _members([0, 1])
+ens = jb.ensemble(scenes, states, T, DT, n_saves=SAVES)  # default: every device of the job
+# the batch as the ensemble places it: a global array, this process holding one member
+from jaxballast._ensemble import _place
+_, placed = _place(*jb.stack_members(scenes, states), 2, None)
+shards = placed.q.addressable_shards
+assert not placed.q.is_fully_addressable and len(shards) == 1 and shards[0].data.shape[0] == 1
+q, ts = np.asarray(ens.solution.q).tolist(), np.asarray(ens.solution.ts).tolist()
+print(json.dumps(dict(q=q, t=ts, member=shards[0].index[0].start or 0)))
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.mark.slow  # two fresh processes compile the batch again (~30 s)
+def test_two_processes_with_jax_distributed_give_the_results_of_one():
+    """Two processes on localhost joined by ``jax.distributed`` (one CPU device each) run
+    one ensemble of two members, a member on each: both get the whole result, equal to the
+    one-process run here."""
+    scenes, states = _members([0, 1])
+    here = jb.ensemble(scenes, states, T, DT, n_saves=SAVES)
+    port, tests = str(_free_port()), os.path.dirname(__file__)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # one device each
+    procs = [subprocess.Popen([sys.executable, "-c", _PROCESS, port, str(pid), tests], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for pid in (0, 1)]  # fmt: skip
+    outs = []
+    try:
+        for proc in procs:
+            stdout, stderr = proc.communicate(timeout=600)
+            assert proc.returncode == 0, stderr[-2000:]
+            outs.append(json.loads(stdout.strip().splitlines()[-1]))
+    finally:
+        for proc in procs:
+            proc.kill()
+    assert sorted(out["member"] for out in outs) == [0, 1]  # a member on each process
+    for out in outs:
+        np.testing.assert_allclose(np.array(out["q"]), np.asarray(here.solution.q), atol=1e-12)
+        np.testing.assert_array_equal(np.array(out["t"]), np.asarray(here.solution.ts))
