@@ -92,6 +92,33 @@ def test_the_gradients_in_phase_and_direction_match_central_differences(bed):
                                 direction=(0.0, 2.0))  # fmt: skip
 
 
+def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_differences(bed):
+    """Many parameters, reverse mode: the base's height at 7 keyframes over the horizon (a
+    waveform; the path rests at each keyframe, from the reference pose at the start), one
+    checkpointed-adjoint gradient for all 7, against central differences for two of them."""
+    scene, state = bed
+    times = float(state.t) + np.linspace(0.0, DURATION, 8)  # s: 8 keyframes, the first fixed
+
+    def obj(heights):  # (7,) m
+        path = jnp.zeros((scene.n_boundaries, 8, 3)).at[0, 1:, 1].set(heights)
+        moved = scene.with_path(times, path)
+        return jb.compaction_objective(
+            moved, state, 35.0, 0.0, duration=DURATION, dt=DT, n_saves=10
+        )[0]  # fmt: skip
+
+    h0 = 4e-4 * np.sin(np.linspace(1.0, 6.0, 7))  # m: about a period and a half up and down
+    value, grad = jax.value_and_grad(obj)(jnp.asarray(h0))
+    assert np.isfinite(float(value)) and grad.shape == (7,) and np.all(np.isfinite(grad))
+    for i in (1, 4):
+        good = []
+        for h in np.logspace(-8, -11, 4):
+            e = np.zeros(7)
+            e[i] = h
+            fd = (float(obj(jnp.asarray(h0 + e))) - float(obj(jnp.asarray(h0 - e)))) / (2 * h)
+            good.append(_agrees(fd, float(grad[i])))
+        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (i, grad, good)
+
+
 @pytest.mark.slow  # CI: Park's gradients against differences (tests/test_park_gradients.py)
 def test_the_objectives_gradient_through_park_matches_central_differences(bed):
     """Forward mode through the implicit solver (Park, at twice the explicit step) for the
