@@ -22,6 +22,7 @@
 
 # %%
 import os
+import time
 from pathlib import Path
 
 import jax
@@ -91,12 +92,12 @@ print(f"gradient check ratio {ratio:.3f} (1 = the gradient predicts the objectiv
 # %%
 freqs = np.linspace(*BOUNDS.frequency, GRID)
 amps = np.linspace(*BOUNDS.amplitude, GRID)
-grid = []
+grid, start = [], time.perf_counter()
 for f in freqs:
     for a in amps:
         if a <= float(BOUNDS.amplitude_limit(f)) * (1 + 1e-12):
             grid.append((f, a, float(objective(f, a))))
-grid = np.array(grid)
+grid, grid_wall = np.array(grid), time.perf_counter() - start
 best_grid = grid[np.argmin(grid[:, 2])]
 print(f"grid: {len(grid)} evaluations; best J = {1e3 * best_grid[2]:.4f} mm at "
       f"{best_grid[0]:.1f} Hz, {1e3 * best_grid[1]:.3f} mm")  # fmt: skip
@@ -115,13 +116,13 @@ def log(k, step):
           f"J = {1e3 * step.value:.4f} mm ({step.source}, check {step.agreement:.2f})")  # fmt: skip
 
 
+start = time.perf_counter()
 tuned = jb.tune(objective, BOUNDS, START, n_iter=ITERATIONS, check=True, log=log)
-best = tuned.best
-evaluations = ITERATIONS * (1 + 4)  # the gradient (about one evaluation) and the check's four
-print(
-    f"tuned: {evaluations} evaluations (counting a gradient as one); best J = "
-    f"{1e3 * best.value:.4f} mm at {best.frequency:.1f} Hz, {1e3 * best.amplitude:.3f} mm"
-)
+tune_wall, best = time.perf_counter() - start, tuned.best
+# a reverse-mode gradient costs about three runs of the objective (experiments/bench_gradient.py)
+runs = f"{ITERATIONS} gradients + {4 * ITERATIONS} runs"
+print(f"tuned: {runs}; best J = {1e3 * best.value:.4f} mm at {best.frequency:.1f} Hz, "
+      f"{1e3 * best.amplitude:.3f} mm")  # fmt: skip
 
 # %% [markdown]
 # ## The path over the grid's map
@@ -136,6 +137,6 @@ points = ax.scatter(grid[:, 0], 1e3 * grid[:, 1], c=1e3 * grid[:, 2], cmap="viri
 fig.colorbar(points, ax=ax, label="grid J (mm)")
 viz.save(fig, OUT / "tuning.png", overwrite=True)
 plt.close(fig)
-print(f"{'method':>8} {'evaluations':>12} {'best J (mm)':>12}")
-print(f"{'grid':>8} {len(grid):>12d} {1e3 * best_grid[2]:>12.4f}")
-print(f"{'tune':>8} {evaluations:>12d} {1e3 * best.value:>12.4f}")
+print(f"{'method':>6} {'simulations':>26} {'wall (s)':>9} {'best J (mm)':>12}")
+print(f"{'grid':>6} {f'{len(grid)} runs':>26} {grid_wall:>9.1f} {1e3 * best_grid[2]:>12.4f}")
+print(f"{'tune':>6} {runs:>26} {tune_wall:>9.1f} {1e3 * best.value:>12.4f}")
