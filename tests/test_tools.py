@@ -236,7 +236,8 @@ def test_the_bed_top_over_an_interval_is_the_highest_grain_point_over_it(rng):
 
 def test_the_gradient_in_the_preload_is_the_static_compliance_and_matches_differences():
     """The sleeper's height after it settles under a preload ``P`` (N/m), differentiated in
-    ``P`` by forward mode through the run: equal to central differences in float64, and to
+    ``P`` by forward and by reverse mode through the run: equal to central differences in
+    float64, and to
     the static compliance ``dy/dP = -1/c`` of its rest height (two contacts in series above
     and below the grain, :func:`rest_height`) to within 1 % (the run has nearly settled)."""
     scene, state = sleeper_scene()
@@ -248,6 +249,7 @@ def test_the_gradient_in_the_preload_is_the_static_compliance_and_matches_differ
 
     y, dy = jax.jvp(lambda p: height(p, diffrax.ForwardMode()), (P,), (1.0,))
     assert float(y) == pytest.approx(float(height(P)), abs=1e-15)
+    assert float(jax.grad(height)(P)) == pytest.approx(float(dy), rel=1e-8)  # reverse mode
     compliance = rest_height(scene, P + 1.0)[0] - rest_height(scene, P)[0]  # linear in P
     assert float(dy) == pytest.approx(compliance, rel=0.01), (float(dy), compliance)
     fd = [(float(height(P + h)) - float(height(P - h))) / (2 * h) for h in (10.0, 1.0)]

@@ -95,15 +95,16 @@ def test_the_gradients_in_phase_and_direction_match_central_differences(bed):
 def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_differences(bed):
     """Many parameters, reverse mode: the base's height at 7 keyframes over the horizon (a
     waveform; the path rests at each keyframe, from the reference pose at the start), one
-    checkpointed-adjoint gradient for all 7, against central differences for two of them."""
+    checkpointed-adjoint gradient for all 7, against central differences for two of them and
+    against forward mode for all."""
     scene, state = bed
     times = float(state.t) + np.linspace(0.0, DURATION, 8)  # s: 8 keyframes, the first fixed
 
-    def obj(heights):  # (7,) m
+    def obj(heights, adjoint=None):  # (7,) m
         path = jnp.zeros((scene.n_boundaries, 8, 3)).at[0, 1:, 1].set(heights)
         moved = scene.with_path(times, path)
         return jb.compaction_objective(
-            moved, state, 35.0, 0.0, duration=DURATION, dt=DT, n_saves=10
+            moved, state, 35.0, 0.0, duration=DURATION, dt=DT, n_saves=10, adjoint=adjoint
         )[0]  # fmt: skip
 
     h0 = 4e-4 * np.sin(np.linspace(1.0, 6.0, 7))  # m: about a period and a half up and down
@@ -117,6 +118,10 @@ def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_diff
             fd = (float(obj(jnp.asarray(h0 + e))) - float(obj(jnp.asarray(h0 - e)))) / (2 * h)
             good.append(_agrees(fd, float(grad[i])))
         assert any(a and b for a, b in zip(good, good[1:], strict=False)), (i, grad, good)
+    # forward mode (seven jvps, vmapped) gives the same gradient
+    v_fwd, g_fwd = forward_value_and_grad(lambda u: obj(u, diffrax.ForwardMode()))(h0)
+    assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(grad), rtol=1e-8)
 
 
 @pytest.mark.slow  # CI: Park's gradients against differences (tests/test_park_gradients.py)
