@@ -34,6 +34,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import metrics as _m
+from ._config import is_traced
 from ._contacts import Flags, init_contacts, overflowed, resize_contacts
 from ._dynamics import (
     accelerations,
@@ -182,11 +183,6 @@ def _check_tools(scene, state, solver) -> None:
         )
 
 
-def _traced(tree) -> bool:
-    """Whether any leaf of `tree` is a tracer (inside jit, vmap or grad)."""
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
-
-
 def _bucket(n: int) -> int:
     """``n`` rounded up to ``16 * 8^k`` (16, 128, 1024, ...): durations within a factor of 8
     share a program (``max_steps`` is static)."""
@@ -226,14 +222,13 @@ def _checkpoints(steps: int) -> int:
     return 1 if steps == 1 else math.floor(-1.5 + math.sqrt(2 * steps + 0.25)) + 1
 
 
-def _loop(max_steps, d, h, adaptive: bool, adjoint):
-    """The static loop bound and adjoint of a run. A fixed-step run without `max_steps`
-    under the checkpointed adjoint (the default) or forward mode is bounded by
-    :data:`_FIXED_BOUND`, with the checkpoints its step-count bucket would have had: its
-    run (the primal program does not hold the checkpoint count) is the same program for
-    every duration, and reverse mode keeps the memory it had. Otherwise the bound is
-    :func:`_max_steps`."""
-    steps = _max_steps(max_steps, d, h, adaptive)
+def _loop(max_steps, steps: int, adaptive: bool, adjoint):
+    """The static loop bound and adjoint of a run whose :func:`_max_steps` is `steps`. A
+    fixed-step run without `max_steps` under the checkpointed adjoint (the default) or
+    forward mode is bounded by :data:`_FIXED_BOUND`, with the checkpoints its step-count
+    bucket would have had: its run (the primal program does not hold the checkpoint count)
+    is the same program for every duration, and reverse mode keeps the memory it had.
+    Otherwise the bound is `steps`."""
     if max_steps is not None or adaptive:
         return steps, adjoint
     if adjoint is None or (
@@ -322,8 +317,8 @@ def solve(
         scene, state, duration, dt, solver, n_saves, series, stepsize_controller, dt0,
         allow_unstable, porosity_grid, bed_columns,
     )  # fmt: skip
-    bound, adjoint = _loop(max_steps, run.duration, run.dt, run.adaptive, adjoint)
-    meter = max(1, _max_steps(max_steps, run.duration, run.dt, run.adaptive) // 200)
+    steps = _max_steps(max_steps, run.duration, run.dt, run.adaptive)
+    bound, adjoint = _loop(max_steps, steps, run.adaptive, adjoint)
     dtype = jnp.asarray(state.q).dtype
     step = jnp.asarray(run.step, dtype)
     state = _begin(run.solver, scene, state, step)
@@ -335,7 +330,7 @@ def solve(
         scene, state, duration, step, run.first_step(dtype), ts, solver=run.solver,
         n_saves=n_saves, series=series, n_columns=run.n_columns, grid=run.grid, settle=settle,
         controller=run.controller, max_steps=bound, adjoint=adjoint,
-        progress=meter if progress else 0, adaptive=run.adaptive,
+        progress=max(1, steps // 200) if progress else 0, adaptive=run.adaptive,
         t_origin=jnp.asarray(state.t, dtype),
     )  # fmt: skip
 
@@ -386,7 +381,7 @@ def _prepare(
     if dt0 is not None and not isinstance(dt0, str):
         _check_time("dt0", dt0)
     explicit = isinstance(solver, SemiImplicitEuler) and controller is None
-    if explicit and h is not None and not _traced(scene.params):
+    if explicit and h is not None and not is_traced(scene.params):
         _check_step(scene, h, allow_unstable)
     if controller is None and not isinstance(solver, GrainSolver):
         controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
@@ -776,7 +771,8 @@ def simulate(
         raise ValueError(f"max_retries must be an integer >= 0; got {max_retries!r}")
     n_total = max(1, round(d / h))
     k = _chunk(scene, chunk_steps)
-    steps, adjoint = _loop(max_steps, k * h, h, run.adaptive, None)  # any duration: one
+    steps = _max_steps(max_steps, k * h, h, run.adaptive)
+    steps, adjoint = _loop(max_steps, steps, run.adaptive, None)  # any duration: one program
     dtype = jnp.asarray(state.q).dtype
     t0 = float(state.t)
     grid = np.asarray(save_times(jnp.asarray(t0, dtype), jnp.asarray(h, dtype), n_total, n_saves))

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._config import is_traced
 from ._scene import Scene
 from ._simulate import solve
 from ._state import State
@@ -145,7 +146,7 @@ def compaction_objective(
         raise ValueError(f"compaction_objective: window must be in (0, 1]; got {window!r}")
     if not (isinstance(n_saves, int) and n_saves >= 1):
         raise ValueError(f"compaction_objective: n_saves must be an integer >= 1; got {n_saves!r}")
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(direction)):
+    if is_traced(direction):
         d = jnp.asarray(direction)
         if d.shape != (2,):
             raise ValueError(f"compaction_objective: direction must be (2,); got {d.shape}")

@@ -100,6 +100,14 @@ def test_any_duration_runs_the_same_loop_and_gradients_keep_their_checkpoints(mo
     assert seen[-1][1]["max_steps"] == 128
 
 
+@pytest.mark.parametrize("columns", [0, -2, 1.5, True, "3"])
+def test_a_bad_bed_column_count_is_refused_before_any_work(columns, monkeypatch):
+    scene, state = drop()
+    monkeypatch.setattr(_simulate, "_solve", lambda *a, **k: pytest.fail("a run started"))
+    with pytest.raises(ValueError, match="bed_columns must be an integer >= 1 or None"):
+        jb.solve(scene, state, 0.010, DT, n_saves=2, series=True, bed_columns=columns)
+
+
 def test_memory_does_not_grow_with_the_number_of_steps():
     """10^8 steps asked for, 128 allowed: the solve returns at once with STEPS raised (before,
     a grid of every step was allocated first). 128 is the bucket of the 100-step runs above:

@@ -73,15 +73,8 @@ def test_the_gradients_in_phase_and_direction_match_central_differences(bed):
     p0, th0 = 0.3, 1.3  # rad: a shifted start, 16 degrees off the vertical
     value, grad = jax.value_and_grad(obj, argnums=(0, 1))(p0, th0)
     assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(grad, float)))
-    for g, shift in (
-        (float(grad[0]), lambda h: ((p0 + h, th0), (p0 - h, th0))),
-        (float(grad[1]), lambda h: ((p0, th0 + h), (p0, th0 - h))),
-    ):
-        good = []
-        for h in np.logspace(-3, -7, 5):
-            up, down = shift(h)
-            good.append(_agrees((float(obj(*up)) - float(obj(*down))) / (2 * h), g))
-        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (g, good)
+    for i in (0, 1):
+        _agrees_on_a_plateau(lambda u: obj(*u), (p0, th0), grad, i, np.logspace(-3, -7, 5))
     forward = lambda u: obj(u[0], u[1], diffrax.ForwardMode())  # noqa: E731
     v_fwd, g_fwd = forward_value_and_grad(forward)(jnp.array([p0, th0]))
     assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
@@ -111,13 +104,7 @@ def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_diff
     value, grad = jax.value_and_grad(obj)(jnp.asarray(h0))
     assert np.isfinite(float(value)) and grad.shape == (7,) and np.all(np.isfinite(grad))
     for i in (1, 4):
-        good = []
-        for h in np.logspace(-8, -11, 4):
-            e = np.zeros(7)
-            e[i] = h
-            fd = (float(obj(jnp.asarray(h0 + e))) - float(obj(jnp.asarray(h0 - e)))) / (2 * h)
-            good.append(_agrees(fd, float(grad[i])))
-        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (i, grad, good)
+        _agrees_on_a_plateau(lambda u: obj(jnp.asarray(u)), h0, grad, i, np.logspace(-8, -11, 4))
     # forward mode (seven jvps, vmapped) gives the same gradient
     v_fwd, g_fwd = forward_value_and_grad(lambda u: obj(u, diffrax.ForwardMode()))(h0)
     assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
@@ -144,29 +131,28 @@ def test_the_objectives_gradient_through_park_matches_central_differences(bed):
     assert np.isfinite(value)
     _matches_central_differences(lambda f, a: obj(f, a, p0, th0), (f0, a0), grad[:2])
     for i in (2, 3):  # phase and direction
-        good = []
-        for h in np.logspace(-3, -7, 5):
-            e = np.zeros(4)
-            e[i] = h
-            fd = (float(obj(*(u0 + e))) - float(obj(*(u0 - e)))) / (2 * h)
-            good.append(_agrees(fd, float(grad[i])))
-        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (i, grad, good)
+        _agrees_on_a_plateau(lambda u: obj(*u), u0, grad, i, np.logspace(-3, -7, 5))
 
 
 def _matches_central_differences(obj, point, grad):
     """``grad`` ``(dJ/df, dJ/dA)`` of ``obj(f, a)`` at ``point`` is finite and agrees with
     central differences at two neighbouring steps of a sweep, for each parameter."""
-    f0, a0 = point
     assert np.all(np.isfinite(np.asarray(grad, float)))
-    for g, steps, shift in (
-        (float(grad[0]), np.logspace(-2, -6, 5), lambda h: ((f0 + h, a0), (f0 - h, a0))),
-        (float(grad[1]), np.logspace(-8, -11, 4), lambda h: ((f0, a0 + h), (f0, a0 - h))),
-    ):
-        good = []
-        for h in steps:
-            up, down = shift(h)
-            good.append(_agrees((float(obj(*up)) - float(obj(*down))) / (2 * h), g))
-        assert any(a and b for a, b in zip(good, good[1:], strict=False)), (g, good)
+    value = lambda u: obj(*u)  # noqa: E731
+    _agrees_on_a_plateau(value, point, grad, 0, np.logspace(-2, -6, 5))
+    _agrees_on_a_plateau(value, point, grad, 1, np.logspace(-8, -11, 4))
+
+
+def _agrees_on_a_plateau(value, u0, grad, i, steps):
+    """``grad[i]`` agrees (:func:`_agrees`) with the central difference of ``value(u)``
+    along ``u[i]`` at ``u0`` for two neighbouring steps of the sweep `steps`."""
+    u0, g = np.asarray(u0, float), float(grad[i])
+    good = []
+    for h in steps:
+        e = np.zeros_like(u0)
+        e[i] = h
+        good.append(_agrees((float(value(u0 + e)) - float(value(u0 - e))) / (2 * h), g))
+    assert any(a and b for a, b in zip(good, good[1:], strict=False)), (i, g, good)
 
 
 def test_the_objective_is_the_change_of_the_centre_of_gravity_height(bed):
