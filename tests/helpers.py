@@ -125,3 +125,21 @@ def count_compiles(name: str = ""):
         yield seen
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def agrees_on_a_plateau(check, steps, run: int = 2) -> list[bool]:
+    """Evaluate ``check(h)`` (a finite-difference step agrees with a gradient) over the sweep
+    `steps` until `run` neighbouring steps agree; the flags seen (the caller asserts that the
+    last `run` of them hold). Stopping there costs nothing: later steps could only add
+    another plateau."""
+    flags: list[bool] = []
+    for h in steps:
+        flags.append(bool(check(h)))
+        if len(flags) >= run and all(flags[-run:]):
+            break
+    return flags
+
+
+def has_plateau(flags, run: int = 2) -> bool:
+    """`run` neighbouring True flags."""
+    return len(flags) >= run and all(flags[-run:])

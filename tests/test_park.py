@@ -352,17 +352,17 @@ def test_adaptive_park_runs_and_converges_with_tolerance():
     (landings, bounces) and its error against a tight-tolerance run (rtol 1e-8) falls as the
     tolerance is tightened (about fivefold a decade: the force jump at contact onsets,
     not the smooth local error, limits it). Down to rtol 1e-6 no ``dtmin`` is needed (the
-    contact list of a step holds the contacts about to begin); the reference at 1e-8 still
-    needs ``dtmin`` with ``force_dtmin`` to pass the onsets, where the dashpot force jumps
-    by ``mu dDelta`` (``PhysicsConfig(onset_ramp=True)`` removes the jump: then 1e-8 runs
-    without it too, measured 3616 steps for these 40 ms)."""
+    contact list of a step holds the contacts about to begin); the reference at 1e-7 is
+    given ``dtmin`` with ``force_dtmin`` to pass the onsets, where the dashpot force jumps
+    by ``mu dDelta`` (``PhysicsConfig(onset_ramp=True)`` removes the jump). A reference
+    at 1e-8 took 7004 accepted and 996 rejected steps, all of its 8000."""
     polys = [_square(0.05, 0.002, 0.04), _square(0.1, 0.004, 0.03), _square(0.155, 0.001, 0.035)]
     scene, q0 = _scene(polys, beta=0.3)
     state = jb.initial_state(scene, q0)
     duration, dt0 = 0.04, 1e-4
     n = int(round(duration / dt0))
     finals, counts = [], []
-    for tol in (*TOLS, 1e-8):  # the last: the reference
+    for tol in (*TOLS, 1e-7):  # the last: the reference
         floor = dict(dtmin=jnp.asarray(1e-8), force_dtmin=True) if tol < TOLS[-1] else {}
         ctrl = diffrax.PIDController(
             rtol=jnp.asarray(tol), atol=jnp.asarray(0.01 * tol), pcoeff=0.3, icoeff=0.3, **floor

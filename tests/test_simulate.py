@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import count_compiles
+from helpers import agrees_on_a_plateau, count_compiles, has_plateau
 
 import jaxballast as jb
 from jaxballast import Status, _simulate
@@ -196,22 +196,16 @@ def test_gradient_of_rebound_height_matches_finite_differences(corner):
     # mask changes and the difference quotient jumps. Where the masks at theta +- h equal the
     # nominal one, the quotient must agree with the gradient on a plateau of two decades.
     for i, steps in enumerate((np.logspace(-4, -9, 6), np.logspace(-5, -10, 6))):
-        good = []
-        for h in steps:
+
+        def check(h, i=i):
             up, mask_up = _probe(scene, q0, np.asarray(theta) + h * np.eye(2)[i])
             down, mask_down = _probe(scene, q0, np.asarray(theta) - h * np.eye(2)[i])
             error = abs((up - down) / (2 * h) - grad[i]) / abs(grad[i])
             same = np.array_equal(mask_up, mask) and np.array_equal(mask_down, mask)
-            good.append(same and error <= 1e-5)
-        assert _longest_run(good) >= 3, (i, good)
+            return same and error <= 1e-5
 
-
-def _longest_run(flags) -> int:
-    best = streak = 0
-    for flag in flags:
-        streak = streak + 1 if flag else 0
-        best = max(best, streak)
-    return best
+        flags = agrees_on_a_plateau(check, steps, run=3)  # stops at the first 3 in a row
+        assert has_plateau(flags, run=3), (i, flags)
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ import jaxballast as jb
 
 SIDE = 0.05  # m, the grain
 M, P = 100.0, 2000.0  # kg/m, N/m: the sleeper's mass and preload
-DT = 2e-5  # s
+DT = 8e-5  # s (half the stable step)
 K_C = 2000.0  # rad/s
 
 
@@ -234,23 +234,36 @@ def test_the_bed_top_over_an_interval_is_the_highest_grain_point_over_it(rng):
         assert top == pytest.approx(clipped.bounds[3], abs=1e-9), (a, b)
 
 
-def test_the_gradient_in_the_preload_is_the_static_compliance_and_matches_differences():
-    """The sleeper's height after it settles under a preload ``P`` (N/m), differentiated in
-    ``P`` by forward and by reverse mode through the run: equal to central differences in
-    float64, and to
-    the static compliance ``dy/dP = -1/c`` of its rest height (two contacts in series above
-    and below the grain, :func:`rest_height`) to within 1 % (the run has nearly settled)."""
+def _preloaded_height(adjoint=None):
+    """The sleeper's height after 0.3 s under a preload ``p`` (N/m), a function of ``p``."""
     scene, state = sleeper_scene()
 
-    def height(p, adjoint=None):
+    def height(p):
         loaded = eqx.tree_at(lambda s: s.tools.force, scene, jnp.stack([0.0, -p, 0.0])[None])
         sol = jb.solve(loaded, state, 0.3, DT, n_saves=40, series=True, adjoint=adjoint)
         return sol.final.tools.q[0, 1]
 
-    y, dy = jax.jvp(lambda p: height(p, diffrax.ForwardMode()), (P,), (1.0,))
+    return scene, height
+
+
+def test_the_gradient_in_the_preload_is_the_static_compliance_and_matches_differences():
+    """The sleeper's height after it settles under a preload ``P`` (N/m), differentiated in
+    ``P`` by forward mode through the run: equal to central differences in float64, and to
+    the static compliance ``dy/dP = -1/c`` of its rest height (two contacts in series above
+    and below the grain, :func:`rest_height`) to within 1 % (the run has nearly settled)."""
+    scene, height = _preloaded_height()
+    _, forward = _preloaded_height(diffrax.ForwardMode())
+    y, dy = jax.jvp(forward, (P,), (1.0,))
     assert float(y) == pytest.approx(float(height(P)), abs=1e-15)
-    assert float(jax.grad(height)(P)) == pytest.approx(float(dy), rel=1e-8)  # reverse mode
     compliance = rest_height(scene, P + 1.0)[0] - rest_height(scene, P)[0]  # linear in P
     assert float(dy) == pytest.approx(compliance, rel=0.01), (float(dy), compliance)
     fd = [(float(height(P + h)) - float(height(P - h))) / (2 * h) for h in (10.0, 1.0)]
     assert any(abs(d - float(dy)) <= 1e-4 * abs(float(dy)) for d in fd), (fd, float(dy))
+
+
+@pytest.mark.slow  # CI: forward mode and differences above; reverse mode: test_tune (no tools)
+def test_the_reverse_mode_gradient_in_the_preload_equals_forward_mode():
+    _, height = _preloaded_height()
+    _, forward = _preloaded_height(diffrax.ForwardMode())
+    _, dy = jax.jvp(forward, (P,), (1.0,))
+    assert float(jax.grad(height)(P)) == pytest.approx(float(dy), rel=1e-8)

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import agrees_on_a_plateau, has_plateau
 
 import jaxballast as jb
 from jaxballast._tune import forward_value_and_grad
@@ -85,11 +86,9 @@ def test_the_gradients_in_phase_and_direction_match_central_differences(bed):
                                 direction=(0.0, 2.0))  # fmt: skip
 
 
-def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_differences(bed):
-    """Many parameters, reverse mode: the base's height at 7 keyframes over the horizon (a
-    waveform; the path rests at each keyframe, from the reference pose at the start), one
-    checkpointed-adjoint gradient for all 7, against central differences for two of them and
-    against forward mode for all."""
+def _waveform(bed):
+    """The objective of the base's height at 7 keyframes over the horizon (a waveform; the
+    path rests at each keyframe, from the reference pose at the start), and a start."""
     scene, state = bed
     times = float(state.t) + np.linspace(0.0, DURATION, 8)  # s: 8 keyframes, the first fixed
 
@@ -101,11 +100,25 @@ def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_diff
         )[0]  # fmt: skip
 
     h0 = 4e-4 * np.sin(np.linspace(1.0, 6.0, 7))  # m: about a period and a half up and down
+    return obj, h0
+
+
+def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_differences(bed):
+    """Many parameters, reverse mode: one checkpointed-adjoint gradient for all 7 keyframe
+    heights of a waveform, against central differences for two of them."""
+    obj, h0 = _waveform(bed)
     value, grad = jax.value_and_grad(obj)(jnp.asarray(h0))
     assert np.isfinite(float(value)) and grad.shape == (7,) and np.all(np.isfinite(grad))
     for i in (1, 4):
         _agrees_on_a_plateau(lambda u: obj(jnp.asarray(u)), h0, grad, i, np.logspace(-8, -11, 4))
-    # forward mode (seven jvps, vmapped) gives the same gradient
+
+
+@pytest.mark.slow  # CI: forward mode against reverse mode for (f, A), and the differences above
+def test_a_waveforms_forward_mode_gradient_equals_its_reverse_mode_gradient(bed):
+    """Seven jvps (vmapped, ``diffrax.ForwardMode``) give the reverse-mode gradient of the
+    waveform's keyframe heights."""
+    obj, h0 = _waveform(bed)
+    value, grad = jax.value_and_grad(obj)(jnp.asarray(h0))
     v_fwd, g_fwd = forward_value_and_grad(lambda u: obj(u, diffrax.ForwardMode()))(h0)
     assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(grad), rtol=1e-8)
@@ -145,14 +158,17 @@ def _matches_central_differences(obj, point, grad):
 
 def _agrees_on_a_plateau(value, u0, grad, i, steps):
     """``grad[i]`` agrees (:func:`_agrees`) with the central difference of ``value(u)``
-    along ``u[i]`` at ``u0`` for two neighbouring steps of the sweep `steps`."""
+    along ``u[i]`` at ``u0`` for two neighbouring steps of the sweep `steps` (the sweep
+    stops at the first such pair)."""
     u0, g = np.asarray(u0, float), float(grad[i])
-    good = []
-    for h in steps:
+
+    def check(h):
         e = np.zeros_like(u0)
         e[i] = h
-        good.append(_agrees((float(value(u0 + e)) - float(value(u0 - e))) / (2 * h), g))
-    assert any(a and b for a, b in zip(good, good[1:], strict=False)), (i, g, good)
+        return _agrees((float(value(u0 + e)) - float(value(u0 - e))) / (2 * h), g)
+
+    flags = agrees_on_a_plateau(check, steps)
+    assert has_plateau(flags), (i, g, flags)
 
 
 def test_the_objective_is_the_change_of_the_centre_of_gravity_height(bed):
