@@ -15,13 +15,14 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._contacts import ContactState, detect, evaluate
-from ._forces import ContactForces, ContactList, body_loads
+from ._forces import ContactForces, ContactList, body_loads, dashpots
 from ._scene import Scene
 from ._state import Observed, ToolState
 
 __all__ = [
     "boundary_state", "all_bodies", "mass_matrix", "loads", "accelerations", "kinetic_energy",
-    "observe", "fresh_loads", "start_tools", "advance_tools", "predict_tools", "tool_accelerations",
+    "observe", "fresh_loads", "dashpot_blocks", "damped_accelerations", "start_tools",
+    "advance_tools", "predict_tools", "tool_accelerations",
 ]  # fmt: skip
 
 
@@ -152,6 +153,50 @@ def accelerations(scene: Scene, load: Float[Array, "grains 3"]) -> Float[Array, 
     g = scene.n_grains
     inv = jnp.stack([scene.shapes.inv_mass[:g]] * 2 + [scene.shapes.inv_inertia[:g]], axis=1)
     return load * inv
+
+
+def dashpot_blocks(
+    scene: Scene, q_all: Float[Array, "bodies 3"], cf: ContactForces
+) -> Float[Array, "grains 3 3"]:
+    """The dashpots' damping matrix, block diagonal per grain ``(grains, 3, 3)`` (N s/m,
+    N s, N m s per m): ``D_i = sum_c mu_c g g^T + d_c s s^T`` over the contacts acting on
+    grain ``i``, ``g = (n, r x n)`` and ``s = (t, r x t)`` the rates of the contact's depth
+    and slip in the grain's velocity (``r`` from its centroid to the contact point), with
+    the coefficients of :func:`~jaxballast._forces.dashpots`. Symmetric positive
+    semi-definite; the other grain of a contact is not coupled (its block is its own)."""
+    mu, d_t = dashpots(scene.shapes, scene.params, scene.config, cf)
+    t = jnp.stack([-cf.normal[:, 1], cf.normal[:, 0]], -1)  # B's edge direction
+    out = jnp.zeros((scene.n_bodies, 3, 3), cf.force.dtype)
+    for body in (cf.body_a, cf.body_b):
+        arm = cf.point - q_all[body, :2]
+        rows = [jnp.concatenate([d, (arm[:, 0] * d[:, 1] - arm[:, 1] * d[:, 0])[:, None]], 1)
+                for d in (cf.normal, t)]  # fmt: skip
+        block = mu[:, None, None] * rows[0][:, :, None] * rows[0][:, None, :]
+        block = block + d_t[:, None, None] * rows[1][:, :, None] * rows[1][:, None, :]
+        out = out.at[body].add(block)
+    return out[: scene.n_grains]
+
+
+def damped_accelerations(
+    scene: Scene, load: Float[Array, "grains 3"], blocks: Float[Array, "grains 3 3"], h
+) -> Float[Array, "grains 3"]:
+    """``(M + h D)^{-1} F`` per grain: the accelerations of a step whose dashpots act at the
+    new velocity (``D`` from :func:`dashpot_blocks`, ``h`` the step, s). The block is made
+    dimensionless, ``I + h M^{-1/2} D M^{-1/2}`` (eigenvalues >= 1), and solved by Cramer's
+    rule."""
+    s = jnp.sqrt(accelerations(scene, jnp.ones_like(load)))  # M^{-1/2} per degree of freedom
+    a = jnp.eye(3, dtype=load.dtype) + h * s[:, :, None] * blocks * s[:, None, :]
+    return s * _solve3(a, s * load)
+
+
+def _solve3(a: Float[Array, "n 3 3"], b: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+    """Batched 3x3 solves by Cramer's rule (for well-conditioned blocks)."""
+    c0 = jnp.cross(a[:, :, 1], a[:, :, 2])
+    c1 = jnp.cross(a[:, :, 2], a[:, :, 0])
+    c2 = jnp.cross(a[:, :, 0], a[:, :, 1])
+    det = jnp.sum(a[:, :, 0] * c0, -1)
+    x = jnp.stack([jnp.sum(b * c, -1) for c in (c0, c1, c2)], -1)
+    return x / det[:, None]
 
 
 def kinetic_energy(scene: Scene, v: Float[Array, "grains 3"]) -> Float[Array, ""]:

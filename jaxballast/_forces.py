@@ -34,6 +34,7 @@ __all__ = [
     "friction_force",
     "contact_forces",
     "body_loads",
+    "dashpots",
     "depth",
 ]
 
@@ -77,14 +78,18 @@ def normal_force(delta, ddelta, m_star, params: Params, config: PhysicsConfig):
     lam = c * delta
     if config.damping:
         with jax.named_scope("damping"):
-            mu = 2.0 * params.beta * jnp.sqrt(c * m_star)
-            damp = mu * ddelta
+            damp = _dashpot(params, m_star) * ddelta
             if config.onset_ramp:
                 damp = damp * jnp.minimum(1.0, delta / params.ramp)
             lam = lam + damp
     if config.clip_tension:
         lam = jnp.maximum(lam, 0.0)
     return lam
+
+
+def _dashpot(params: Params, m_star):
+    """The normal dashpot coefficient ``mu = 2 beta sqrt(c m*)`` (N s/m per m)."""
+    return 2.0 * params.beta * jnp.sqrt(m_star * params.k_c**2 * m_star)
 
 
 def friction_force(lam, v_t, xi, m_star, h, params: Params, config: PhysicsConfig):
@@ -227,3 +232,27 @@ def body_loads(
     load_b = jnp.concatenate([-fa, -_cross(arm_b, fa)[:, None]], 1)
     out = jnp.zeros((n_bodies, 3), fa.dtype)
     return out.at[cf.body_a].add(load_a).at[cf.body_b].add(load_b)
+
+
+def dashpots(
+    shapes: Shapes, params: Params, config: PhysicsConfig, cf: ContactForces
+) -> tuple[Float[Array, " C"], Float[Array, " C"]]:
+    """The dashpot coefficients acting in each contact of `cf` (N s/m per m): normal
+    ``mu`` (times the onset ramp) where the contact acts and its normal force is not
+    clipped to 0, and tangential ``d_t`` where it sticks (``stick_slip`` friction); 0
+    elsewhere, and both 0 without damping. The force on A is ``-mu dDelta/dt n - d_t v_t t``
+    from these terms: what an implicit treatment of the dashpot takes implicitly."""
+    zero = jnp.zeros_like(cf.normal_force)
+    if not config.damping:
+        return zero, zero
+    m_star = 1.0 / (shapes.inv_mass[cf.body_a] + shapes.inv_mass[cf.body_b])
+    mu = _dashpot(params, m_star)
+    if config.onset_ramp:
+        mu = mu * jnp.minimum(1.0, cf.depth / params.ramp)
+    acting = cf.mask & (cf.normal_force > 0.0) if config.clip_tension else cf.mask
+    mu = jnp.where(acting, mu, 0.0)
+    if config.friction != "stick_slip":
+        return mu, zero
+    k_t = params.kappa_t * m_star * params.k_c**2
+    d_t = 2.0 * params.beta * jnp.sqrt(k_t * m_star)
+    return mu, jnp.where(cf.stick, d_t, 0.0)

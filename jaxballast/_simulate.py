@@ -374,7 +374,7 @@ def _prepare(
     solver = SemiImplicitEuler() if solver is None else solver
     if dt is None:
         with jax.ensure_compile_time_eval():
-            dt = stable_step(scene)
+            dt = stable_step(scene, solver=solver)
     d, h = _check_args(scene, state, duration, dt, n_saves, solver)
     if series and n_saves == 0:
         raise ValueError("series=True needs n_saves >= 1 (the series are saved at those times)")
@@ -382,7 +382,7 @@ def _prepare(
         _check_time("dt0", dt0)
     explicit = isinstance(solver, SemiImplicitEuler) and controller is None
     if explicit and h is not None and not is_traced(scene.params):
-        _check_step(scene, h, allow_unstable)
+        _check_step(scene, h, allow_unstable, solver)
     if controller is None and not isinstance(solver, GrainSolver):
         controller = _reference_controller(scene, 1e-6, 1e-8, None, None)
     adaptive = controller is not None and not isinstance(controller, diffrax.ConstantStepSize)
@@ -999,15 +999,16 @@ def _energy_of(scene: Scene, state: State, cf):
     )
 
 
-def _check_step(scene: Scene, dt: float, allow_unstable: bool):
+def _check_step(scene: Scene, dt: float, allow_unstable: bool, solver=None):
     """Refuse an explicit step above :func:`stable_step` (unless `allow_unstable`)."""
     with jax.ensure_compile_time_eval():  # concrete even when solve is traced by a caller's jit
-        limit = float(np.min(np.asarray(stable_step(scene, safety=1.0))))
+        limit = float(np.min(np.asarray(stable_step(scene, safety=1.0, solver=solver))))
     if dt > limit * (1 + 1e-9) and not allow_unstable:
         raise SimulationError(
             f"the step dt = {dt:g} s is above the stable step of the explicit scheme, {limit:g} s "
-            "for this scene (stable_step(scene, safety=1)); above it the scheme ejects grains "
-            "without an error. Lower dt, use solver=Park(), or pass allow_unstable=True"
+            "for this scene (stable_step(scene, safety=1, solver=solver)); above it the scheme "
+            "ejects grains without an error. Lower dt, use solver=Park() or "
+            "SemiImplicitEuler(dashpot='implicit'), or pass allow_unstable=True"
         )
 
 
@@ -1047,6 +1048,7 @@ def stable_step(
     n_grains: int | None = None,
     packing: float | None = None,
     safety: float = 0.9,
+    solver: SemiImplicitEuler | None = None,
 ) -> Float[Array, ""]:
     r"""A stable explicit step (s) for a scene: ``stable_step(scene)`` (or, older form,
     ``stable_step(params, shapes, n_grains)``).
@@ -1062,6 +1064,8 @@ def stable_step(
     packing`` when given). The stick spring adds ``kappa_t`` to the stiffness. The
     scene's configuration is respected: without damping ``zeta = 0``; with friction
     ``"none"`` or ``"regularized"`` there is no stick spring. ``s`` is a safety factor.
+    With ``solver=SemiImplicitEuler(dashpot="implicit")`` the dashpots act at the new
+    velocity and leave the bound (``zeta = 0``): ``2.8x`` the step at ``beta = 1.24``.
 
     This is a *stability* limit, not an accuracy target: at this step the clipped
     restitution of a damped impact is well below its closed form (tests measure it).
@@ -1079,7 +1083,8 @@ def stable_step(
         packing = jnp.sqrt(2.0 * jnp.max(1.0 + m * r**2 / j))
     elif packing is None:
         packing = 3.0
-    beta = params.beta if damping else jnp.zeros_like(params.beta)
+    implicit = isinstance(solver, SemiImplicitEuler) and solver.dashpot == "implicit"
+    beta = params.beta if damping and not implicit else jnp.zeros_like(params.beta)
     kappa = params.kappa_t if stick else jnp.zeros_like(params.kappa_t)
     omega = packing * params.k_c * jnp.sqrt(1.0 + kappa)
     return safety * 2.0 * (jnp.sqrt(1.0 + beta**2) - beta) / omega

@@ -40,7 +40,8 @@ from ._scene import Scene
 from ._simulate import stable_step
 
 __all__ = [
-    "DEFAULT_ACCURACY", "accurate_step", "accurate_theta", "discrete_restitution",
+    "DEFAULT_ACCURACY", "accurate_step", "accurate_theta", "beta_for_restitution",
+    "discrete_restitution",
     "impact_error", "restitution", "step_for",
 ]  # fmt: skip
 
@@ -68,7 +69,7 @@ def restitution(zeta: float) -> float:
     return math.exp(-(zeta / s) * math.log((zeta + s) / (zeta - s)))
 
 
-def discrete_restitution(theta: float, zeta, phase) -> np.ndarray:
+def discrete_restitution(theta: float, zeta, phase, dashpot: str = "explicit") -> np.ndarray:
     """Restitution of impacts integrated by the explicit scheme at ``theta = h omega``, for
     damping ratios `zeta` and onset phases `phase` (broadcast together).
 
@@ -76,13 +77,18 @@ def discrete_restitution(theta: float, zeta, phase) -> np.ndarray:
     above the surface (``0 <= phase < 1``), moves at speed 1 towards it, and is integrated
     with ``v += h (-x - 2 zeta v)`` (force only while ``x > 0`` and compressive, damping
     from the old velocity), ``x += h v``, until it has left the surface; returns the speed
-    of separation."""
+    of separation. ``dashpot="implicit"``: the dashpot of an acting contact takes the new
+    velocity, ``v += h (-x - 2 zeta v) / (1 + 2 zeta h)``
+    (``SemiImplicitEuler(dashpot="implicit")``)."""
+    _check_dashpot(dashpot)
     h = float(theta)
     zeta, phase = np.broadcast_arrays(np.asarray(zeta, float), np.asarray(phase, float))
     x, v = -phase * h, np.ones_like(phase)  # x: penetration depth (> 0 in contact)
     out = np.full(x.shape, np.nan)
     for _ in range(int(60.0 / h) + 100):
         force = np.where(x > 0.0, np.minimum(-x - 2.0 * zeta * v, 0.0), 0.0)
+        if dashpot == "implicit":
+            force = force / np.where(force < 0.0, 1.0 + 2.0 * zeta * h, 1.0)
         v = v + h * force
         x = x + h * v
         done = (x <= 0.0) & (v < 0.0) & np.isnan(out)
@@ -92,7 +98,48 @@ def discrete_restitution(theta: float, zeta, phase) -> np.ndarray:
     raise RuntimeError(f"an impact did not end (theta={theta})")
 
 
-def impact_error(theta: float, zetas: tuple[float, ...]) -> float:
+def beta_for_restitution(e: float, theta: float = 0.0, dashpot: str = "explicit") -> float:
+    """The damping ratio that gives a face-on impact the restitution `e` in ``(0, 1)``:
+    of the clipped law's closed form (:func:`restitution`) for ``theta = 0``, else of the
+    explicit scheme at ``theta = h k_c`` (:func:`discrete_restitution` averaged over
+    onset phases, with the dashpot treatment `dashpot`), so that a scene run at that step
+    keeps the restitution asked for. Bisection on ``zeta`` in ``[0, 5]`` (for the explicit
+    dashpot, up to half its stability limit ``(4 - theta^2) / (4 theta)``; the
+    restitution falls as the damping grows); raises ``ValueError`` when no ratio
+    reaches `e` at that step."""
+    ok = isinstance(e, (int, float, np.floating)) and not isinstance(e, bool)
+    if not (ok and 0.0 < e < 1.0):
+        raise ValueError(f"e must be a restitution in (0, 1); got {e!r}")
+    if not (isinstance(theta, (int, float, np.floating)) and 0.0 <= theta < 2.0):
+        raise ValueError(f"theta must be h k_c in [0, 2); got {theta!r}")
+    _check_dashpot(dashpot)
+    phases = (np.arange(_PHASES) + 0.5) / _PHASES
+
+    def rest(z):
+        if theta == 0.0:
+            return restitution(z)
+        return float(np.mean(discrete_restitution(theta, z, phases, dashpot)))
+
+    lo, hi = 0.0, 5.0  # restitution 0.01 for the closed form
+    if dashpot == "explicit" and theta > 0.0:  # well within the scheme's stability limit
+        hi = min(hi, 0.5 * (4.0 - theta**2) / (4.0 * theta))
+    if not rest(hi) <= e <= rest(lo):
+        raise ValueError(
+            f"no damping ratio in [0, {hi:.3g}] gives restitution {e} at theta = {theta} "
+            f"({dashpot} dashpot): it spans {rest(hi):.3g}..{rest(lo):.3g}"
+        )
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if rest(mid) > e else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def _check_dashpot(dashpot):
+    if dashpot not in ("explicit", "implicit"):
+        raise ValueError(f"dashpot must be 'explicit' or 'implicit'; got {dashpot!r}")
+
+
+def impact_error(theta: float, zetas: tuple[float, ...], dashpot: str = "explicit") -> float:
     """The largest error of the explicit scheme's impacts at ``theta = h omega``: for each
     damping ratio in `zetas` the restitution averaged over onset phases, relative to the
     closed form (the systematic error of the dissipation: an impact begins anywhere within
@@ -101,7 +148,7 @@ def impact_error(theta: float, zetas: tuple[float, ...]) -> float:
     energy (those errors do not cancel on average over a few bounces: they random-walk)."""
     phases = (np.arange(_PHASES) + 0.5) / _PHASES
     z = np.asarray((0.0,) + tuple(zetas))[:, None]
-    e = discrete_restitution(theta, z, phases[None, :])
+    e = discrete_restitution(theta, z, phases[None, :], dashpot)
     exact = np.asarray([restitution(float(v)) for v in z[:, 0]])
     rel = np.abs(np.mean(e, axis=1) - exact) / exact
     rel[0] = float(np.max(np.abs(e[0] ** 2 - 1.0)))  # the undamped impact: its energy
@@ -109,20 +156,22 @@ def impact_error(theta: float, zetas: tuple[float, ...]) -> float:
 
 
 @functools.lru_cache(maxsize=256)
-def accurate_theta(tol: float, zetas: tuple[float, ...]) -> float:
-    """The largest ``theta = h omega`` at which :func:`_worst_error` stays within `tol` for
-    the damping ratios `zetas` (and the undamped impact): from the explicit stability limit
+def accurate_theta(tol: float, zetas: tuple[float, ...], dashpot: str = "explicit") -> float:
+    """The largest ``theta = h omega`` at which :func:`impact_error` stays within `tol` for
+    the damping ratios `zetas` (and the undamped impact), for the dashpot treatment
+    `dashpot` (see :func:`discrete_restitution`): from the explicit stability limit
     down a grid of four steps per octave to the first ``theta`` that meets `tol` with its
     two smaller neighbours (the error is not monotone near the limit), then bisected
     towards the next larger grid point (:func:`impact_error`). Scaled units; ``0 < tol < 1``."""
-    zmax = max(zetas, default=0.0)
+    _check_dashpot(dashpot)
+    zmax = max(zetas, default=0.0) if dashpot == "explicit" else 0.0
     limit = 2.0 * (math.sqrt(1.0 + zmax**2) - zmax)
     grid = limit * 2.0 ** (-np.arange(1, 4 * 20) / 4.0)
     ok = [None] * len(grid)
 
     def meets(i):
         if ok[i] is None:
-            ok[i] = impact_error(float(grid[i]), zetas) <= tol
+            ok[i] = impact_error(float(grid[i]), zetas, dashpot) <= tol
         return ok[i]
 
     for i in range(len(grid) - 2):
@@ -133,16 +182,17 @@ def accurate_theta(tol: float, zetas: tuple[float, ...]) -> float:
     lo, hi = float(grid[i]), float(grid[i - 1]) if i > 0 else float(grid[0]) * 2.0**0.25
     for _ in range(10):
         mid = math.sqrt(lo * hi)
-        lo, hi = (mid, hi) if impact_error(mid, zetas) <= tol else (lo, mid)
+        lo, hi = (mid, hi) if impact_error(mid, zetas, dashpot) <= tol else (lo, mid)
     return lo
 
 
-def accurate_step(scene: Scene, tol: float = 0.01) -> float:
+def accurate_step(scene: Scene, tol: float = 0.01, solver=None) -> float:
     """The largest explicit step (s) at which an impact of the scene's contacts keeps its
     restitution within `tol` (relative) of the clipped law's closed form and an undamped
     impact its energy within `tol`; never above :func:`~jaxballast.stable_step` (see the
     module notes for the model). ``0 < tol < 1``; the steps needed grow about as
-    ``1 / tol``.
+    ``1 / tol``. `solver`: the explicit scheme's dashpot treatment is taken from it
+    (``SemiImplicitEuler(dashpot="implicit")``; default the explicit dashpot).
 
     Returns a Python float."""
     ok = isinstance(tol, (int, float, np.floating)) and not isinstance(tol, bool)
@@ -156,17 +206,20 @@ def accurate_step(scene: Scene, tol: float = 0.01) -> float:
     k_c = float(np.max(np.asarray(scene.params.k_c)))
     beta = float(np.max(np.asarray(scene.params.beta))) if scene.config.damping else 0.0
     zetas = tuple(round(float(z), 9) for z in beta * np.linspace(1.0, corner, _ZETAS))
-    theta = accurate_theta(float(tol), zetas if beta > 0 else ())
-    return min(theta / (corner * k_c), float(np.min(np.asarray(stable_step(scene)))))
+    dashpot = getattr(solver, "dashpot", "explicit")
+    theta = accurate_theta(float(tol), zetas if beta > 0 else (), dashpot)
+    limit = float(np.min(np.asarray(stable_step(scene, solver=solver))))
+    return min(theta / (corner * k_c), limit)
 
 
-def step_for(scene: Scene, accuracy: float | str = DEFAULT_ACCURACY) -> float:
+def step_for(scene: Scene, accuracy: float | str = DEFAULT_ACCURACY, solver=None) -> float:
     """The explicit step (s) for an accuracy request: :func:`accurate_step` at relative
-    tolerance `accuracy` in (0, 1), or :func:`~jaxballast.stable_step` for ``"stable"``."""
+    tolerance `accuracy` in (0, 1), or :func:`~jaxballast.stable_step` for ``"stable"``
+    (for the explicit scheme `solver`, default the explicit dashpot)."""
     check_accuracy(accuracy)
     if accuracy == "stable":
-        return float(np.min(np.asarray(stable_step(scene))))
-    return accurate_step(scene, accuracy)
+        return float(np.min(np.asarray(stable_step(scene, solver=solver))))
+    return accurate_step(scene, accuracy, solver)
 
 
 def check_accuracy(accuracy) -> None:
