@@ -63,6 +63,8 @@ from ._state import State as State
 from ._state import Status as Status
 from ._state import ToolState as ToolState
 from ._timestep import accurate_step as accurate_step
+from ._timestep import beta_for_restitution as beta_for_restitution
+from ._timestep import discrete_restitution as discrete_restitution
 from ._tools import Tools as Tools
 from ._tune import TuneBounds as TuneBounds
 from ._tune import Tuned as Tuned
@@ -90,5 +92,6 @@ __all__ = [
     "ensemble", "Ensemble", "Tools", "ToolState", "TuneBounds", "Tuned", "TuneStep",
     "compaction_objective", "tune", "gradient_check", "ensemble_objective", "stack_members",
     "load_checkpoint", "checkpoint_writer", "Checkpoint", "sieve_size",
-    "simulate", "solve", "stable_step", "accurate_step", "validate_polygon", "world_vertices",
+    "simulate", "solve", "stable_step", "accurate_step", "beta_for_restitution",
+    "discrete_restitution", "validate_polygon", "world_vertices",
 ]  # fmt: skip
