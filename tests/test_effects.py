@@ -61,13 +61,18 @@ step = eqx.filter_jit(_step)
 
 
 def step_jaxpr(solver="explicit", **config) -> jcore.Jaxpr:
-    """The jaxpr of one step of `solver` (``"explicit"``, ``"park"``) or of the reference
-    solve's vector field (``"reference"``) for the configuration ``config``."""
+    """The jaxpr of one step of `solver` (``"explicit"``, ``"implicit_dashpot"``,
+    ``"park"``) or of the reference solve's vector field (``"reference"``) for the
+    configuration ``config``."""
     scene, state = scene_and_state()
     scene = scene.with_config(**config)
     y = Kin(state.q, state.v, jnp.zeros((), state.q.dtype))
     if solver == "explicit":
         closed = eqx.filter_make_jaxpr(_step)(scene, state.t, y, state.contacts)
+    elif solver == "implicit_dashpot":
+        implicit = jb.SemiImplicitEuler(dashpot="implicit")
+        step = lambda sc, t, y, cs: implicit.step(None, t, t + DT, y, sc, cs, False)[0]
+        closed = eqx.filter_make_jaxpr(step)(scene, state.t, y, state.contacts)
     elif solver == "park":
         # a stand-in Park state of the right structure (its values do not enter a trace)
         shape = eqx.filter_eval_shape(jb.park_state, scene, state, DT).contacts
@@ -166,10 +171,11 @@ def test_friction_off_has_no_friction_operations():
     assert prims_on.count("abs") > prims_off.count("abs")
 
 
-@pytest.mark.parametrize("solver", ["park", "reference"])
+@pytest.mark.parametrize("solver", ["implicit_dashpot", "park", "reference"])
 @pytest.mark.parametrize("name", ["all_off", "default", "moving_boundaries", "regularized"])
 def test_every_solver_traces_exactly_the_effects_that_are_on(solver, name):
-    """The same rule for the implicit step and the reference ODE as for the explicit step."""
+    """The same rule for the explicit step with the implicit dashpot, the implicit step and
+    the reference ODE as for the explicit step."""
     on = effects_on(name)
     _, _, scopes, _ = census(step_jaxpr(solver, **config_of(name)))
     for effect in EFFECTS:

@@ -169,3 +169,22 @@ def test_coulomb_friction_holds_at_the_implicit_dashpots_step():
     late = t > 0.1  # sliding steadily: a parabola in time, down the slope
     curvature = 2.0 * np.polyfit(t[late], travel[1][late], 2)[0]
     assert curvature == pytest.approx(-a, rel=0.01), (curvature, -a)
+
+
+def test_the_rebound_is_differentiable_in_the_damping():
+    """Forward mode through the implicit dashpot: ``de/dbeta`` of the face-on bounce at
+    ``omega h = 0.3`` against central differences in float64 (the contact's steps do not
+    change within the differences' steps), and the damping lowers the rebound."""
+    import diffrax
+
+    scene, state = _bounce(0.3)
+
+    def rebound(beta):
+        sc = scene.with_params(beta=beta)
+        sol = jb.solve(sc, state, 400 * DT, DT, solver=IMPLICIT, adjoint=diffrax.ForwardMode())
+        return sol.final.v[0, 1] / V_IN
+
+    e, de = jax.jvp(rebound, (jnp.asarray(BETA),), (jnp.asarray(1.0),))
+    fd = [(float(rebound(BETA + h)) - float(rebound(BETA - h))) / (2 * h) for h in (1e-5, 1e-6)]
+    assert float(de) < 0.0 and np.isfinite(float(e))
+    assert any(abs(d - float(de)) <= 1e-6 * abs(float(de)) for d in fd), (fd, float(de))
