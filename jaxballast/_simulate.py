@@ -1047,7 +1047,7 @@ def stable_step(
     shapes=None,
     n_grains: int | None = None,
     packing: float | None = None,
-    safety: float = 0.9,
+    safety: float | None = None,
     solver: SemiImplicitEuler | None = None,
 ) -> Float[Array, ""]:
     r"""A stable explicit step (s) for a scene: ``stable_step(scene)`` (or, older form,
@@ -1063,9 +1063,16 @@ def stable_step(
     factor 2): ``p = sqrt(2 max(1 + m R^2/J))`` from the grains' mass properties (``p =
     packing`` when given). The stick spring adds ``kappa_t`` to the stiffness. The
     scene's configuration is respected: without damping ``zeta = 0``; with friction
-    ``"none"`` or ``"regularized"`` there is no stick spring. ``s`` is a safety factor.
+    ``"none"`` or ``"regularized"`` there is no stick spring. ``s`` is a safety factor,
+    by default 0.9.
+
     With ``solver=SemiImplicitEuler(dashpot="implicit")`` the dashpots act at the new
-    velocity and leave the bound (``zeta = 0``): ``2.8x`` the step at ``beta = 1.24``.
+    velocity and leave the bound (``zeta = 0``). That is proven for one contact, not for a
+    pile (the dashpots of a grain's contact partners stay explicit), and a pile can go
+    unstable below it: a fill of 4000 grains at 0.9 of it ejected grains within 0.15 s
+    (:func:`simulate` raised), at 0.6 it did not. So the default safety factor there is
+    0.5 (``1.6x`` the explicit dashpot's step at ``beta = 1.24``); ``safety=1`` is the
+    bound the run is refused above.
 
     This is a *stability* limit, not an accuracy target: at this step the clipped
     restitution of a damped impact is well below its closed form (tests measure it).
@@ -1084,6 +1091,8 @@ def stable_step(
     elif packing is None:
         packing = 3.0
     implicit = isinstance(solver, SemiImplicitEuler) and solver.dashpot == "implicit"
+    if safety is None:
+        safety = 0.5 if implicit else 0.9
     beta = params.beta if damping and not implicit else jnp.zeros_like(params.beta)
     kappa = params.kappa_t if stick else jnp.zeros_like(params.kappa_t)
     omega = packing * params.k_c * jnp.sqrt(1.0 + kappa)

@@ -84,16 +84,20 @@ def test_the_damping_that_keeps_the_restitution_at_a_step():
 
 
 def test_the_stable_step_drops_the_damping_and_bad_choices_are_refused():
+    """The bound the run is refused above (``safety=1``) is the undamped one; the proposed
+    step keeps half of it (a pile can go unstable nearer the bound)."""
     scene, _ = _bounce(0.3)
     scene = scene.with_params(k_c=2000.0)
-    undamped = float(jb.stable_step(scene.with_params(beta=0.0)))
-    assert float(jb.stable_step(scene, solver=IMPLICIT)) == pytest.approx(undamped, rel=1e-12)
-    ratio = float(jb.stable_step(scene, solver=IMPLICIT)) / float(jb.stable_step(scene))
+    bound = float(jb.stable_step(scene, solver=IMPLICIT, safety=1.0))
+    undamped = float(jb.stable_step(scene.with_params(beta=0.0), safety=1.0))
+    assert bound == pytest.approx(undamped, rel=1e-12)
+    assert float(jb.stable_step(scene, solver=IMPLICIT)) == pytest.approx(0.5 * bound, rel=1e-12)
+    ratio = bound / float(jb.stable_step(scene, safety=1.0))
     assert ratio == pytest.approx(1.0 / (np.sqrt(1.0 + BETA**2) - BETA), rel=1e-9)  # 2.83
     with pytest.raises(ValueError, match="SemiImplicitEuler.dashpot must be"):
         jb.SemiImplicitEuler(dashpot="trapezoidal")
     _, st = _bounce(0.3)
-    h = 0.95 * float(jb.stable_step(scene, solver=IMPLICIT))
+    h = 0.95 * bound
     with pytest.raises(jb.SimulationError, match="above the stable step"):
         jb.solve(scene, st, 10 * h, h)  # the explicit dashpot at the implicit one's step
     with pytest.raises(jb.SimulationError, match="above the stable step"):
@@ -104,40 +108,43 @@ def test_the_stable_step_drops_the_damping_and_bad_choices_are_refused():
 @pytest.fixture(scope="module")
 def pile():
     """Twelve random grains (restitution 0.1 by the closed form) filled into a box with the
-    implicit dashpot at 0.95 of its stable step, 2.7x the explicit scheme's; and the same
-    start run with the explicit dashpot at that step (allowed past its bound)."""
+    implicit dashpot at its stable step (``safety`` 0.5, 1.6x the explicit scheme's) and at
+    0.9 of its bound (2.7x), and with the explicit dashpot at that larger step (allowed past
+    its bound)."""
     from jaxballast.scenes import FillSpec, fill_scene
 
     scene, state, _ = fill_scene(FillSpec(n_grains=12, seed=4), jb.Params(beta=BETA))
-    h = 0.95 * float(jb.stable_step(scene, solver=IMPLICIT))
+    h = float(jb.stable_step(scene, solver=IMPLICIT))
+    near = 0.9 * float(jb.stable_step(scene, solver=IMPLICIT, safety=1.0))
     kw = dict(n_saves=20, series=True)
-    good = jb.simulate(scene, state, 0.6, h, solver=IMPLICIT, **kw)
-    bad = jb.solve(scene, state, 0.6, h, allow_unstable=True, **kw)
-    return scene, h, good, bad
+    runs = [jb.simulate(scene, state, 0.6, dt, solver=IMPLICIT, **kw) for dt in (h, near)]
+    bad = jb.solve(scene, state, 0.6, near, allow_unstable=True, **kw)
+    return scene, (h, near), runs, bad
 
 
 def test_a_pile_settles_at_a_step_where_the_explicit_dashpot_ejects_grains(pile):
-    """At 2.7x the explicit stable step the implicit dashpot fills the box: no status bit,
-    every grain inside the box and below its start, the kinetic energy down to a
-    thousandth of its peak; the explicit dashpot at the same step throws grains out at
-    metres per second."""
-    scene, h, good, bad = pile
-    assert h > 2.5 * float(jb.stable_step(scene))
-    assert int(good.solution.status) == 0
-    ke = np.asarray(good.solution.series["kinetic_energy"])
-    assert ke[-1] < 1e-3 * ke.max(), ke
-    q = np.asarray(good.final.q)
+    """At its stable step, and in this pile at 0.9 of its bound too (2.7x the explicit
+    stable step), the implicit dashpot fills the box: no status bit, every grain inside the
+    box, the kinetic energy down to a thousandth of its peak; the explicit dashpot at 2.7x
+    throws grains out at metres per second."""
+    scene, (h, near), runs, bad = pile
+    assert h > 1.5 * float(jb.stable_step(scene)) and near > 2.5 * float(jb.stable_step(scene))
     x0, y0, x1, _ = scene.container
-    assert np.all((q[:, 0] > x0) & (q[:, 0] < x1)) and np.all(q[:, 1] > y0)
-    assert float(np.max(np.asarray(good.solution.series["max_speed"])[-5:])) < 0.05
+    for good in runs:
+        assert int(good.solution.status) == 0
+        ke = np.asarray(good.solution.series["kinetic_energy"])
+        assert ke[-1] < 1e-3 * ke.max(), ke
+        q = np.asarray(good.final.q)
+        assert np.all((q[:, 0] > x0) & (q[:, 0] < x1)) and np.all(q[:, 1] > y0)
+        assert float(np.max(np.asarray(good.solution.series["max_speed"])[-5:])) < 0.05
     fast = float(np.max(np.asarray(bad.series["max_speed"])))
     assert fast > 1.0 or int(bad.status) != 0, fast
 
 
 def _incline(theta):
     """A 0.1 x 0.05 m block at rest on a plank inclined at ``theta`` (rad, friction 0.6,
-    restitution 0.1 by the closed form), run 0.3 s with the implicit dashpot at 0.95 of its
-    stable step."""
+    restitution 0.1 by the closed form), run 0.3 s with the implicit dashpot at its stable
+    step."""
     u, n = np.array([np.cos(theta), np.sin(theta)]), np.array([-np.sin(theta), np.cos(theta)])
     plank = rect(0.0, 0.0, 2.0, 0.1, theta) - 0.05 * n
     block = rect(*(0.025 + 1e-9) * n, 0.1, 0.05, theta)
@@ -152,7 +159,7 @@ def test_coulomb_friction_holds_at_the_implicit_dashpots_step():
     runs = [_incline(np.deg2rad(a)) for a in (20.0, 35.0)]
     scenes = jax.tree.map(lambda *a: jnp.stack(a), *[r[0] for r in runs])
     states = jax.tree.map(lambda *a: jnp.stack(a), *[r[1] for r in runs])
-    h = 0.95 * min(float(jb.stable_step(r[0], solver=IMPLICIT)) for r in runs)
+    h = min(float(jb.stable_step(r[0], solver=IMPLICIT)) for r in runs)
     n_saves = 30
 
     @jax.jit

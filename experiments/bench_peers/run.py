@@ -22,7 +22,7 @@ XLA compilation inside it (``jax.monitoring``), so ``wall_s - compile_s`` is the
 Every row is timed on the same machine in the same run; the table gives each one's time to
 solution over Box2D's (these machines are shared and noisy: quote the ratios).
 
-Writes ``experiments/results/bench_peers.csv`` and ``.json``.
+Writes ``experiments/results/bench_peers.csv`` and ``.json`` (``--name`` another name).
 """
 
 from __future__ import annotations
@@ -106,6 +106,7 @@ def main(argv=None) -> None:
     ap.add_argument("--dtypes", nargs="+", default=["float64"], choices=["float64", "float32"])
     ap.add_argument("--peer-python", default=None)
     ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--name", default="bench_peers", help="results file name (no suffix)")
     ap.add_argument("--one", nargs=3, metavar=("N", "VARIANT", "DTYPE"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.one:
@@ -129,9 +130,9 @@ def main(argv=None) -> None:
     RESULTS.mkdir(exist_ok=True)
     meta = dict(host=os.uname().nodename, cpus=os.cpu_count(), loadavg=os.getloadavg(),
                 time=time.strftime("%Y-%m-%d %H:%M:%S"), duration=a.duration)  # fmt: skip
-    (RESULTS / "bench_peers.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
+    (RESULTS / f"{a.name}.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
     keys = sorted({k for r in rows for k in r})
-    with open(RESULTS / "bench_peers.csv", "w", newline="") as f:
+    with open(RESULTS / f"{a.name}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, keys)
         w.writeheader()
         w.writerows(rows)

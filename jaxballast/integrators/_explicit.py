@@ -15,11 +15,15 @@ to its own new velocity and its contact partners' old one (block Jacobi):
 
 with ``D`` the dashpots' damping matrix per grain (``3 x 3``,
 :func:`~jaxballast._dynamics.dashpot_blocks`). Damping alone then never goes unstable, and
-a damped contact is stable wherever the undamped one is (``h omega <= 2`` between two free
-grains; ``2 zeta + 2 sqrt(zeta^2 + 1)`` against a boundary): the dashpot no longer limits
-the step, :func:`jaxballast.stable_step` drops it from the bound. The scheme is still first
-order; the restitution of an impact at a given step is that of
-:func:`jaxballast.discrete_restitution` with ``dashpot="implicit"``.
+one damped contact is stable wherever the undamped one is (``h omega <= 2`` between two free
+grains; ``2 zeta + 2 sqrt(zeta^2 + 1)`` against a boundary), so
+:func:`jaxballast.stable_step` drops the dashpot from its bound. In a pile the dashpots of a
+grain's contact partners act at their old velocity, and that is not covered: a fill of
+4000 grains went unstable at 0.9 of the bound (grains ejected within 0.15 s; simulate's
+energy check raised), so the proposed step keeps a safety factor of 0.5 (still 1.6x the
+explicit dashpot's step at ``beta = 1.24``). The scheme is first order; the restitution of
+an impact at a given step is that of :func:`jaxballast.discrete_restitution` with
+``dashpot="implicit"``.
 """
 
 from __future__ import annotations
