@@ -99,9 +99,11 @@ def discrete_restitution(theta: float, zeta, phase, dashpot: str = "explicit") -
 
 
 def beta_for_restitution(e: float, theta: float = 0.0, dashpot: str = "explicit") -> float:
-    """The damping ratio that gives a face-on impact the restitution `e` in ``(0, 1)``:
-    of the clipped law's closed form (:func:`restitution`) for ``theta = 0``, else of the
-    explicit scheme at ``theta = h k_c`` (:func:`discrete_restitution` averaged over
+    """The damping ratio ``zeta`` that gives one contact's impact the restitution `e` in
+    ``(0, 1)`` (``zeta = beta`` for a contact of frequency ``k_c``; a face-on square on two
+    contacts has ``sqrt(2)`` times both): of the clipped law's closed form
+    (:func:`restitution`) for ``theta = 0``, else of the explicit scheme at ``theta = h
+    omega`` (:func:`discrete_restitution` averaged over
     onset phases, with the dashpot treatment `dashpot`), so that a scene run at that step
     keeps the restitution asked for. Bisection on ``zeta`` in ``[0, 5]`` (for the explicit
     dashpot, up to half its stability limit ``(4 - theta^2) / (4 theta)``; the
