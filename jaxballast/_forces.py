@@ -92,6 +92,16 @@ def _dashpot(params: Params, m_star):
     return 2.0 * params.beta * jnp.sqrt(m_star * params.k_c**2 * m_star)
 
 
+def _stick_spring(params: Params, m_star):
+    """The stick spring ``k_t = kappa_t c`` (N/m per m)."""
+    return params.kappa_t * m_star * params.k_c**2
+
+
+def _stick_dashpot(params: Params, m_star, k_t):
+    """The stick dashpot ``d_t = 2 beta sqrt(k_t m*)`` (N s/m per m)."""
+    return 2.0 * params.beta * jnp.sqrt(k_t * m_star)
+
+
 def friction_force(lam, v_t, xi, m_star, h, params: Params, config: PhysicsConfig):
     """Tangential force along ``t`` and the new stick displacement ``xi`` (m).
 
@@ -102,12 +112,12 @@ def friction_force(lam, v_t, xi, m_star, h, params: Params, config: PhysicsConfi
     cap = params.friction * jnp.maximum(lam, 0.0)
     if config.friction == "regularized":
         return -cap * v_t / jnp.sqrt(v_t**2 + params.v_eps**2), xi
-    k_t = params.kappa_t * m_star * params.k_c**2
+    k_t = _stick_spring(params, m_star)
     xi_trial = xi + v_t * h
     trial = -k_t * xi_trial
     if config.damping:
         with jax.named_scope("damping"):
-            trial = trial - 2.0 * params.beta * jnp.sqrt(k_t * m_star) * v_t
+            trial = trial - _stick_dashpot(params, m_star, k_t) * v_t
     stick = jnp.abs(trial) <= cap
     f_t = jnp.where(stick, trial, cap * jnp.sign(trial))
     return f_t, jnp.where(stick, xi_trial, -f_t / k_t)
@@ -253,6 +263,5 @@ def dashpots(
     mu = jnp.where(acting, mu, 0.0)
     if config.friction != "stick_slip":
         return mu, zero
-    k_t = params.kappa_t * m_star * params.k_c**2
-    d_t = 2.0 * params.beta * jnp.sqrt(k_t * m_star)
+    d_t = _stick_dashpot(params, m_star, _stick_spring(params, m_star))
     return mu, jnp.where(cf.stick, d_t, 0.0)

@@ -32,8 +32,8 @@ def _bounce(theta):
 
 @jax.jit
 def _rebounds(scenes, states):
-    """``e = v_out / v_in`` of a batch of bounces run 400 steps, and their lateral and
-    angular speeds; with each member's dashpot treatment (``implicit`` static)."""
+    """``e = v_out / v_in`` of a batch of bounces run 400 steps with the implicit dashpot,
+    and their lateral and angular speeds."""
 
     def one(scene, state):
         v = jb.solve(scene, state, 400 * DT, DT, solver=IMPLICIT, allow_unstable=True).final.v

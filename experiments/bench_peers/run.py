@@ -65,13 +65,14 @@ def one_jaxballast(n: int, variant: str, dtype: str, duration: float) -> dict:
         grains, box, density=sc.DENSITY, params=jb.Params(k_c=sc.OMEGA_C, friction=sc.FRICTION),
         container=(0.0, 0.0, s.width, s.wall_height),
     )  # fmt: skip
-    h = float(jb.stable_step(scene, solver=solver))
-    beta = jb.beta_for_restitution(sc.RESTITUTION, h * sc.OMEGA_C, variant)
-    if variant == "explicit":
-        beta = jb.beta_for_restitution(sc.RESTITUTION)  # 1.24, closed form
+    if variant == "implicit":  # the step does not depend on beta: keep e = 0.1 at it
+        h = float(jb.stable_step(scene, solver=solver))
+        beta = jb.beta_for_restitution(sc.RESTITUTION, h * sc.OMEGA_C, variant)
+        scene = scene.with_params(beta=beta)
+    else:  # the closed form's 1.24, and the step it allows
+        beta = jb.beta_for_restitution(sc.RESTITUTION)
         scene = scene.with_params(beta=beta)
         h = float(jb.stable_step(scene, solver=solver))
-    scene = scene.with_params(beta=beta)
     state = jb.initial_state(scene, q0)
     t0 = time.perf_counter()
     run = jb.simulate(scene, state, duration, h, solver=solver)
