@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._config import Params, PhysicsConfig
-from ._geometry import Shapes, rotation
+from ._geometry import Shapes, rotate
 
 __all__ = [
     "ContactList",
@@ -47,13 +47,17 @@ def _cross(a, b):
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
+def _dot(a, b):
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
 def depth(qa, qb, rho_a, rho_b, e_b):
     """Depth ``Delta = nu . (x - p)`` of A's vertex behind B's edge line, and the geometry."""
-    x = qa[:2] + rotation(qa[2]) @ rho_a
-    p = qb[:2] + rotation(qb[2]) @ rho_b
-    e = rotation(qb[2]) @ e_b
+    x = qa[:2] + rotate(qa[2], rho_a)
+    p = qb[:2] + rotate(qb[2], rho_b)
+    e = rotate(qb[2], e_b)
     nu = _perp(e)
-    return jnp.dot(nu, x - p), (x, e)
+    return _dot(nu, x - p), (x, e)
 
 
 def contact_kinematics(qa, qb, va, vb, rho_a, rho_b, e_b):
@@ -69,7 +73,7 @@ def contact_kinematics(qa, qb, va, vb, rho_a, rho_b, e_b):
     point = x + 0.5 * delta * n
     vel = lambda q, v: v[:2] + v[2] * _perp(point - q[:2])
     v_rel = vel(qa, va) - vel(qb, vb)
-    return delta, ddelta, point, n, e, jnp.dot(e, v_rel)
+    return delta, ddelta, point, n, e, _dot(e, v_rel)
 
 
 def normal_force(delta, ddelta, m_star, params: Params, config: PhysicsConfig):

@@ -321,10 +321,20 @@ def rotation(phi: Float[Array, "..."]) -> Float[Array, "... 2 2"]:
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
 
+def rotate(phi: Float[Array, "..."], a: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    """``R(phi) a`` for vectors ``a (..., 2)``, ``phi`` (rad) broadcast against ``a[..., 0]``.
+
+    Written out elementwise: XLA on CPU sends a contraction this small (a batch of 2x2
+    matrix-vector products) to a library kernel several times slower than the fused
+    arithmetic."""
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    x, y = a[..., 0], a[..., 1]
+    return jnp.stack([c * x - s * y, s * x + c * y], -1)
+
+
 def world_vertices(shapes: Shapes, q: Float[Array, "bodies 3"]) -> Float[Array, "bodies V 2"]:
     """World coordinates (m) of every (padded) vertex for poses ``q = (x, y, phi)``."""
-    rot = rotation(q[:, 2])
-    return jnp.einsum("bij,bvj->bvi", rot, shapes.rho) + q[:, None, :2]
+    return rotate(q[:, 2, None], shapes.rho) + q[:, None, :2]
 
 
 # --- chamfering: sharp corners are cut near the vertex -----------------------------------

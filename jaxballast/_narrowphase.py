@@ -73,8 +73,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._compact import nonzero
 from ._config import PhysicsConfig
-from ._geometry import Shapes, rotation
+from ._geometry import Shapes, rotate
 
 __all__ = [
     "WorldShapes", "to_world", "VertexHits", "vertex_hits", "pair_hits", "bounding_boxes",
@@ -85,12 +86,14 @@ __all__ = [
 class WorldShapes(eqx.Module):
     """Vertex tables rotated into the world frame for the current poses (one per body).
 
-    Shapes: ``p``, ``e``, ``nu``, ``b``, ``b_next`` ``(bodies, V, 2)``; the scalar tables are
+    Shapes: ``p``, ``p_next`` (the edge's end, the next valid vertex), ``e``, ``nu``, ``b``,
+    ``b_next`` ``(bodies, V, 2)``; the scalar tables are
     those of :class:`Shapes`; ``reach`` ``(bodies, 1)`` (m) how far outside the body a vertex
     held past one of its acute corners can lie (:func:`_reach`; the same in every pose).
     """
 
     p: Float[Array, "bodies V 2"]
+    p_next: Float[Array, "bodies V 2"]
     e: Float[Array, "bodies V 2"]
     nu: Float[Array, "bodies V 2"]
     b: Float[Array, "bodies V 2"]
@@ -105,11 +108,12 @@ class WorldShapes(eqx.Module):
 
 def to_world(shapes: Shapes, q: Float[Array, "bodies 3"]) -> WorldShapes:
     """Rotate and translate the vertex tables of every body to poses ``q = (x, y, phi)``."""
-    rot = rotation(q[:, 2])
-    turn = lambda a: jnp.einsum("bij,bvj->bvi", rot, a)
+    turn = lambda a: rotate(q[:, 2, None], a)
     e = turn(shapes.e)
+    p = turn(shapes.rho) + q[:, None, :2]
     return WorldShapes(
-        p=turn(shapes.rho) + q[:, None, :2],
+        p=p,
+        p_next=jnp.take_along_axis(p, _next(shapes.vmask)[..., None], axis=-2),
         e=e,
         nu=jnp.stack([-e[..., 1], e[..., 0]], -1),
         b=turn(shapes.bisector),
@@ -161,16 +165,17 @@ def _take(w: WorldShapes, i) -> WorldShapes:
     return jax.tree_util.tree_map(lambda a: a[i], w)
 
 
-def _inside(x, p, e, length, vmask):
-    """Crossing-number point-in-polygon of points ``x (V, 2)`` in polygon ``p (V, 2)``."""
-    a = p[None, :, :]
-    b = (p + length[:, None] * e)[None, :, :]
-    xx = x[:, None, :]
-    straddle = (a[..., 1] > xx[..., 1]) != (b[..., 1] > xx[..., 1])
-    dy = jnp.where(straddle, b[..., 1] - a[..., 1], 1.0)
-    x_cross = a[..., 0] + (xx[..., 1] - a[..., 1]) * (b[..., 0] - a[..., 0]) / dy
-    hits = straddle & (xx[..., 0] < x_cross) & vmask[None, :]
-    return (jnp.sum(hits, axis=1) % 2) == 1
+def _inside(x, depth, wb: WorldShapes):
+    """Crossing-number point-in-polygon of the point ``x (2,)`` in B, from its edge depths
+    ``depth (V,)`` (``nu_k . (x - p_k)``): the ray from ``x`` towards ``+x`` crosses edge k when
+    the edge straddles the ray's line (its ends compared as stored, so two edges meeting at a
+    vertex agree) and ``x`` lies on the inner side of an upward edge (``depth > 0``) or the
+    outer side of a downward one (``depth < 0``); no division. A point within rounding of an
+    edge may go either way: callers treat it as on the boundary."""
+    y, y0, y1 = x[1], wb.p[:, 1], wb.p_next[:, 1]
+    straddle = (y0 > y) != (y1 > y)
+    hits = straddle & jnp.where(y1 > y0, depth > 0.0, depth < 0.0) & wb.vmask
+    return (jnp.sum(hits) % 2) == 1
 
 
 def vertex_hits(
@@ -193,6 +198,13 @@ def vertex_hits(
 
     lengths = jnp.stack([wa.length, _incoming_lengths(wa.length, wa.vmask)], axis=-1)
     return jax.vmap(one)(wa.p, wa.b, wa.e, lengths, wa.vmask)
+
+
+def _next(vmask: Bool[Array, "... V"]) -> Int[Array, "... V"]:
+    """Index of the vertex after each vertex, cyclic over the valid ones (0 at padding)."""
+    v = jnp.arange(vmask.shape[-1])
+    count = jnp.sum(vmask, axis=-1, keepdims=True)
+    return jnp.where(v + 1 < count, v + 1, 0)
 
 
 def _previous(vmask: Bool[Array, "... V"]) -> Int[Array, "... V"]:
@@ -221,7 +233,7 @@ def _rays(b_a, e_a):
     ``(2, 2)``. The incoming edge is ``e_a``'s reflection about the outer bisector ``b_a``
     (``b_a`` bisects the two outward normals)."""
     n = jnp.stack([e_a[1], -e_a[0]])  # outward normal of the outgoing edge
-    n_prev = 2.0 * jnp.dot(b_a, n) * b_a - n
+    n_prev = 2.0 * _dot(b_a, n) * b_a - n
     e_prev = jnp.stack([-n_prev[1], n_prev[0]])
     return jnp.stack([e_a, -e_prev]), jnp.stack([n, n_prev])
 
@@ -300,7 +312,7 @@ def _vertex_hit(
         within = jnp.all(jnp.where(wb.vmask, depth >= 0.0, True))
         cap = jnp.full_like(depth, jnp.inf)
     else:
-        within = _inside(x[None, :], wb.p, wb.e, wb.length, wb.vmask)[0]
+        within = _inside(x, depth, wb)
         cap = wb.depth
     inside = valid_a & jnp.where(touching, on_boundary, within)
     band = valid & (depth >= -tol) & (depth <= cap)
@@ -473,52 +485,144 @@ def candidate_hits(
     The valid rows must be candidates of :func:`vertex_candidates` (with the same `gap`):
     each vertex is taken to lie in the other body's grown box.
 
+    Beyond one block of ``_BLOCK`` rows, two passes. A cheap one (:func:`_may_act`: edge
+    depths, distances and the inside test) keeps the rows that can be active or deep, a
+    superset by construction; the full test (:func:`_vertex_hit`) runs on the kept rows only,
+    compacted. Both passes visit blocks of rows only up to the last row they need (a loop
+    whose trip count is traced), so the cost follows the number of candidates, not the
+    capacity ``K``. Up to one block, the full test runs on every row in one vectorised pass
+    (the same numbers; a smaller program to compile).
+
+    Detection is not differentiated (the force law recomputes depths from the poses of the
+    listed contacts): the inputs are cut from the gradient, so the loops need no adjoint.
+
     Returns :class:`VertexHits` of shape ``(K,)``; rows with ``valid`` False are inactive."""
+    world = jax.lax.stop_gradient(world)
     table = _edge_table(world)
     first = jnp.ones_like(valid) if first is None else first
     lengths = jnp.stack([world.length, _incoming_lengths(world.length, world.vmask)], axis=-1)
+    n_rows = valid.shape[0]
 
-    def one(args):
-        owner, other, vertex, valid, first = args
-        x, b_a, e_a = world.p[owner, vertex], world.b[owner, vertex], world.e[owner, vertex]
-        valid_a = world.vmask[owner, vertex] & valid
-        rows = _from_table(table[other])  # one gather of (V, 16) rows
-        lengths_a = lengths[owner, vertex]
-        return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first, True)
+    def vertex_of(owner, vertex, valid):
+        return world.p[owner, vertex], world.vmask[owner, vertex] & valid
 
-    return _in_blocks(one, (owner, other, vertex, valid, first)).masked(valid)
+    if n_rows <= _BLOCK:  # one block: the full test on every row (a smaller program)
+
+        def each(args):
+            owner, other, vertex, valid, first = args
+            x, valid_a = vertex_of(owner, vertex, valid)
+            b_a, e_a = world.b[owner, vertex], world.e[owner, vertex]
+            rows = _from_table(table[other])
+            lengths_a = lengths[owner, vertex]
+            return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first, True)
+
+        return jax.vmap(each)((owner, other, vertex, valid, first)).masked(valid)
+
+    def near(args):
+        owner, other, vertex, valid = args
+        x, valid_a = vertex_of(owner, vertex, valid)
+        return _may_act(x, valid_a, _from_table(table[other]), config, gap)
+
+    keep = _in_blocks(near, (owner, other, vertex, valid), _last(valid))
+    row = nonzero(keep, n_rows)  # the kept rows first, in order; then n_rows
+
+    def one(r):
+        owner_, other_, vertex_ = owner[r], other[r], vertex[r]
+        x, valid_a = vertex_of(owner_, vertex_, keep[r])
+        b_a, e_a = world.b[owner_, vertex_], world.e[owner_, vertex_]
+        rows = _from_table(table[other_])  # one gather of (V, 18) rows
+        lengths_a = lengths[owner_, vertex_]
+        return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first[r], True)
+
+    safe = jnp.minimum(row, n_rows - 1)
+    hits = _in_blocks(one, safe, jnp.sum(keep, dtype=jnp.int32))
+    back = lambda a: jnp.zeros_like(a).at[row].set(a, mode="drop", unique_indices=True)
+    return jax.tree_util.tree_map(back, hits).masked(valid)
 
 
-def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 16"]:
+def _may_act(x, valid_a, wb: WorldShapes, config: PhysicsConfig, gap: float) -> Bool[Array, ""]:
+    """Whether :func:`_vertex_hit` can find the vertex ``x (2,)`` active or deep against B: it
+    is inside B, on or within `gap` of its boundary, or (``"exit"``) in the band of an edge of
+    B that it projects onto, where a vertex past a sharp corner is held. The bounds are those
+    of :func:`_vertex_hit`, widened by a rounding margin, so the set is a superset."""
+    d = x[None, :] - wb.p
+    depth = _dot(wb.nu, d)
+    t = _dot(wb.e, d)
+    valid = valid_a & wb.vmask
+    tol = _ON_EDGE * wb.length
+    off = t - jnp.clip(t, 0.0, wb.length)
+    dist2 = jnp.where(valid, depth**2 + off**2, jnp.inf)
+    reach2 = (1.0 + 1e-6) * jnp.maximum(gap**2, (2.0 * tol) ** 2)
+    close = jnp.any(dist2 <= reach2)
+    if config.narrow_phase == "convex":
+        within = jnp.all(jnp.where(wb.vmask, depth >= 0.0, True))
+    else:
+        within = _inside(x, depth, wb)
+    keep = within | close
+    if config.edge_choice == "exit":
+        cap = jnp.inf if config.narrow_phase == "convex" else wb.depth + tol
+        over = (t >= -2.0 * tol) & (t <= wb.length + 2.0 * tol)
+        keep |= jnp.any(valid & over & (depth > 0.5 * tol) & (depth <= cap))
+    return valid_a & keep
+
+
+def _last(valid: Bool[Array, " K"]) -> Int[Array, ""]:
+    """One past the last True row of ``valid`` (0 if none)."""
+    return jnp.max(jnp.where(valid, jnp.arange(1, valid.shape[0] + 1, dtype=jnp.int32), 0))
+
+
+def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 18"]:
     """The edge tables of every body side by side (the booleans as 0/1), so a candidate
     gathers its other body with one row gather instead of ten."""
     flag = lambda a: a.astype(world.p.dtype)[..., None]
     scalar = lambda a: a[..., None]
-    parts = (world.p, world.e, world.nu, world.b, world.b_next)
+    parts = (world.p, world.p_next, world.e, world.nu, world.b, world.b_next)
     extra = (scalar(world.length), scalar(world.depth))
     flags = (flag(world.convex), flag(world.convex_next), flag(world.vmask))
     reach = jnp.broadcast_to(world.reach[:, None, :], world.length.shape + (1,))
     return jnp.concatenate(parts + extra + flags + (reach,), axis=-1)
 
 
-def _from_table(rows: Float[Array, "V 16"]) -> WorldShapes:
+def _from_table(rows: Float[Array, "V 18"]) -> WorldShapes:
     """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows."""
     return WorldShapes(
-        p=rows[:, 0:2], e=rows[:, 2:4], nu=rows[:, 4:6], b=rows[:, 6:8], b_next=rows[:, 8:10],
-        length=rows[:, 10], depth=rows[:, 11], convex=rows[:, 12] > 0.5,
-        convex_next=rows[:, 13] > 0.5, vmask=rows[:, 14] > 0.5, reach=rows[0, 15:16],
+        p=rows[:, 0:2], p_next=rows[:, 2:4], e=rows[:, 4:6], nu=rows[:, 6:8], b=rows[:, 8:10],
+        b_next=rows[:, 10:12], length=rows[:, 12], depth=rows[:, 13], convex=rows[:, 14] > 0.5,
+        convex_next=rows[:, 15] > 0.5, vmask=rows[:, 16] > 0.5, reach=rows[0, 17:18],
     )  # fmt: skip
 
 
-# Candidates per block of :func:`candidate_hits`: the block's tables stay in cache (one pass
-# over all K at once is several times slower per candidate once K reaches ~10^4 on CPU).
-_BLOCK = 2048
+# Rows per block of :func:`candidate_hits`: the block's tables stay in cache, and a block
+# past the rows in use is skipped.
+_BLOCK = 512
 
 
-def _in_blocks(fn, args):
-    """``fn`` of one row, vmapped over the leading axis of ``args``; beyond ``_BLOCK`` rows in
-    blocks of ``_BLOCK`` (``lax.map`` with ``batch_size``: a loop over the blocks, so the
-    program holds the test once, plus once for a remainder, whatever the capacity)."""
-    if args[0].shape[0] <= _BLOCK:
-        return jax.vmap(fn)(args)
-    return jax.lax.map(fn, args, batch_size=_BLOCK)
+def _in_blocks(fn, args, count: Int[Array, ""]):
+    """``fn`` of one row, vmapped over the leading axis ``K`` of ``args``, for the rows
+    ``< count`` only: a loop over blocks of ``_BLOCK`` rows (fewer when ``K`` is smaller) that
+    stops after the block holding row ``count - 1``. The rows it does not visit are zeros
+    (the program holds ``fn`` once, whatever ``K``)."""
+    n = jax.tree_util.tree_leaves(args)[0].shape[0]
+    size = min(_BLOCK, n)
+    n_blocks = -(-n // size)
+    pad = n_blocks * size - n
+    padded = jax.tree_util.tree_map(
+        lambda a: jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1)), args
+    )
+    block = lambda b: jax.tree_util.tree_map(
+        lambda a: jax.lax.dynamic_slice_in_dim(a, b * size, size), padded
+    )
+    shapes = jax.eval_shape(jax.vmap(fn), block(0))
+    out = jax.tree_util.tree_map(
+        lambda s: jnp.zeros((n_blocks * size,) + s.shape[1:], s.dtype), shapes
+    )
+    todo = jnp.minimum(-(-count.astype(jnp.int32) // size), n_blocks)
+
+    def body(carry):
+        b, out = carry
+        res = jax.vmap(fn)(block(b))
+        put = lambda o, r: jax.lax.dynamic_update_slice_in_dim(o, r, b * size, 0)
+        return b + 1, jax.tree_util.tree_map(put, out, res)
+
+    _, out = jax.lax.while_loop(lambda c: c[0] < todo, body, (jnp.zeros((), jnp.int32), out))
+    return jax.tree_util.tree_map(lambda a: a[:n], out)

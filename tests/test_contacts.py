@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxballast as jb
-from jaxballast._contacts import _nonzero
+from jaxballast._compact import nonzero as _nonzero
 
 
 def _want(flags, size):

@@ -832,30 +832,34 @@ def test_pair_hits_vmaps_over_a_batch_of_poses():
     assert np.asarray(batched.active).sum(axis=(2, 3)).tolist() == [[2, 0, 0, 0]] * 3 + [[0] * 4]
 
 
-def test_candidate_hits_in_blocks_equal_pair_hits_slot_by_slot():
-    """The compact path on every slot of the 240 shallow pairs (240 x 2 x 16 = 7680 rows, in
-    blocks of ``_BLOCK`` with a remainder; the rows that are not candidates of
-    :func:`vertex_candidates` made invalid) gives the numbers :func:`pair_hits` gives, bit
-    for bit, with the approach gap on; every slot of :func:`pair_hits` that is not a
-    candidate is all zeros."""
+@pytest.mark.parametrize("config", [EXIT, CONVEX], ids=["exit", "convex-nearest"])
+def test_candidate_hits_in_blocks_equal_pair_hits_slot_by_slot(config):
+    """The compact path on the slots of the 240 shallow pairs (240 x 2 x 16 = 7680 rows less
+    the last 37, so the blocks of ``_BLOCK`` end with a part; the rows that are not candidates
+    of :func:`vertex_candidates` made invalid) gives the numbers :func:`pair_hits` gives, bit
+    for bit, with the approach gap on: the cheap first pass keeps every row the full test
+    finds active or deep. Every slot of :func:`pair_hits` that is not a candidate is all
+    zeros."""
     batch, gap = _shallow_batch(), 1e-4
     world = to_world(batch.shapes, batch.q)
     pairs, v = batch.idx.shape[0], V
     p, d, k = (a.reshape(-1) for a in np.meshgrid(np.arange(pairs), [0, 1], np.arange(v),
                                                    indexing="ij"))  # fmt: skip
     idx = np.asarray(batch.idx)
+    rows = p.size - 37
+    p, d, k = p[:rows], d[:rows], k[:rows]
     owner, other = idx[p, d], idx[p, 1 - d]
     assert owner.size > _narrowphase._BLOCK and owner.size % _narrowphase._BLOCK
     cand = np.asarray(vertex_candidates(world, batch.idx, batch.mask, gap))[p, d, k]
     valid = np.asarray(batch.mask)[p] & cand
     got = jax.jit(candidate_hits, static_argnames="config")(
         world, jnp.asarray(owner), jnp.asarray(other), jnp.asarray(k), jnp.asarray(valid),
-        config=EXIT, gap=gap, first=jnp.asarray(d == 0),
+        config=config, gap=gap, first=jnp.asarray(d == 0),
     )  # fmt: skip
-    want = jax.jit(pair_hits, static_argnames="config")(world, batch.idx, batch.mask, EXIT, gap)
+    want = jax.jit(pair_hits, static_argnames="config")(world, batch.idx, batch.mask, config, gap)
     assert int(np.sum(want.active)) > pairs // 2  # the batch does touch
     assert cand.sum() < 0.9 * cand.size  # the box filter does drop slots
     for field in ("active", "edge", "depth", "ratio", "deep"):
         a = np.asarray(getattr(got, field))
-        b = np.asarray(getattr(want, field)).reshape(-1)
+        b = np.asarray(getattr(want, field)).reshape(-1)[:rows]
         np.testing.assert_array_equal(a, b, err_msg=field)

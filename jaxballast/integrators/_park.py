@@ -304,7 +304,7 @@ def _apply(kind: JacobianKind, scene, hist, mat, r):
     if kind == "none":
         return -r / (mass_matrix(scene) * (hist.a0 / hist.h**2))
     if kind == "block":
-        return -jnp.einsum("gij,gj->gi", mat, r)
+        return -jnp.sum(mat * r[:, None, :], axis=-1)  # elementwise: see _geometry.rotate
     return -jax.scipy.linalg.lu_solve(mat, r.reshape(-1)).reshape(r.shape)
 
 
