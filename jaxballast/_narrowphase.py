@@ -86,14 +86,14 @@ __all__ = [
 class WorldShapes(eqx.Module):
     """Vertex tables rotated into the world frame for the current poses (one per body).
 
-    Shapes: ``p``, ``p_next`` (the edge's end, the next valid vertex), ``e``, ``nu``, ``b``,
-    ``b_next`` ``(bodies, V, 2)``; the scalar tables are
+    Shapes: ``p``, ``e``, ``nu``, ``b``, ``b_next`` ``(bodies, V, 2)``; ``y_next`` ``(bodies,
+    V)`` the y of each edge's end (the next valid vertex's); the scalar tables are
     those of :class:`Shapes`; ``reach`` ``(bodies, 1)`` (m) how far outside the body a vertex
     held past one of its acute corners can lie (:func:`_reach`; the same in every pose).
     """
 
     p: Float[Array, "bodies V 2"]
-    p_next: Float[Array, "bodies V 2"]
+    y_next: Float[Array, "bodies V"]
     e: Float[Array, "bodies V 2"]
     nu: Float[Array, "bodies V 2"]
     b: Float[Array, "bodies V 2"]
@@ -113,7 +113,7 @@ def to_world(shapes: Shapes, q: Float[Array, "bodies 3"]) -> WorldShapes:
     p = turn(shapes.rho) + q[:, None, :2]
     return WorldShapes(
         p=p,
-        p_next=jnp.take_along_axis(p, _next(shapes.vmask)[..., None], axis=-2),
+        y_next=jnp.take_along_axis(p[..., 1], _next(shapes.vmask), axis=-1),
         e=e,
         nu=jnp.stack([-e[..., 1], e[..., 0]], -1),
         b=turn(shapes.bisector),
@@ -165,16 +165,16 @@ def _take(w: WorldShapes, i) -> WorldShapes:
     return jax.tree_util.tree_map(lambda a: a[i], w)
 
 
-def _inside(x, depth, wb: WorldShapes):
-    """Crossing-number point-in-polygon of the point ``x (2,)`` in B, from its edge depths
-    ``depth (V,)`` (``nu_k . (x - p_k)``): the ray from ``x`` towards ``+x`` crosses edge k when
+def _inside(y, depth, y0, y1, vmask):
+    """Crossing-number point-in-polygon of a point of height ``y`` in B, from its edge depths
+    ``depth (V,)`` (``nu_k . (x - p_k)``) and the heights ``y0``, ``y1`` ``(V,)`` of the edges'
+    ends (``vmask`` the valid edges): the ray from ``x`` towards ``+x`` crosses edge k when
     the edge straddles the ray's line (its ends compared as stored, so two edges meeting at a
     vertex agree) and ``x`` lies on the inner side of an upward edge (``depth > 0``) or the
     outer side of a downward one (``depth < 0``); no division. A point within rounding of an
     edge may go either way: callers treat it as on the boundary."""
-    y, y0, y1 = x[1], wb.p[:, 1], wb.p_next[:, 1]
     straddle = (y0 > y) != (y1 > y)
-    hits = straddle & jnp.where(y1 > y0, depth > 0.0, depth < 0.0) & wb.vmask
+    hits = straddle & jnp.where(y1 > y0, depth > 0.0, depth < 0.0) & vmask
     return (jnp.sum(hits) % 2) == 1
 
 
@@ -312,7 +312,7 @@ def _vertex_hit(
         within = jnp.all(jnp.where(wb.vmask, depth >= 0.0, True))
         cap = jnp.full_like(depth, jnp.inf)
     else:
-        within = _inside(x, depth, wb)
+        within = _inside(x[1], depth, wb.p[:, 1], wb.y_next, wb.vmask)
         cap = wb.depth
     inside = valid_a & jnp.where(touching, on_boundary, within)
     band = valid & (depth >= -tol) & (depth <= cap)
@@ -518,10 +518,12 @@ def candidate_hits(
 
         return jax.vmap(each)((owner, other, vertex, valid, first)).masked(valid)
 
+    near_table = _near_table(world, config)
+
     def near(args):
         owner, other, vertex, valid = args
         x, valid_a = vertex_of(owner, vertex, valid)
-        return _may_act(x, valid_a, _from_table(table[other]), config, gap)
+        return _may_act(x, valid_a, near_table[other], config, gap)
 
     keep = _in_blocks(near, (owner, other, vertex, valid), _last(valid))
     row = nonzero(keep, n_rows)  # the kept rows first, in order; then n_rows
@@ -530,7 +532,7 @@ def candidate_hits(
         owner_, other_, vertex_ = owner[r], other[r], vertex[r]
         x, valid_a = vertex_of(owner_, vertex_, keep[r])
         b_a, e_a = world.b[owner_, vertex_], world.e[owner_, vertex_]
-        rows = _from_table(table[other_])  # one gather of (V, 18) rows
+        rows = _from_table(table[other_])  # one gather of (15, V) rows
         lengths_a = lengths[owner_, vertex_]
         return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first[r], True)
 
@@ -540,30 +542,52 @@ def candidate_hits(
     return jax.tree_util.tree_map(back, hits).masked(valid)
 
 
-def _may_act(x, valid_a, wb: WorldShapes, config: PhysicsConfig, gap: float) -> Bool[Array, ""]:
-    """Whether :func:`_vertex_hit` can find the vertex ``x (2,)`` active or deep against B: it
-    is inside B, on or within `gap` of its boundary, or (``"exit"``) in the band of an edge of
-    B that it projects onto, where a vertex past a sharp corner is held. The bounds are those
-    of :func:`_vertex_hit`, widened by a rounding margin, so the set is a superset."""
-    d = x[None, :] - wb.p
-    depth = _dot(wb.nu, d)
-    t = _dot(wb.e, d)
-    valid = valid_a & wb.vmask
-    tol = _ON_EDGE * wb.length
-    off = t - jnp.clip(t, 0.0, wb.length)
+def _may_act(x, valid_a, rows: Float[Array, "8 V"], config: PhysicsConfig, gap: float):
+    """Whether :func:`_vertex_hit` can find the vertex ``x (2,)`` active or deep against B
+    (``rows``: B's :func:`_near_table`): it is inside B, on or within `gap` of its boundary,
+    or (``"exit"``) in the band of an edge of B that it projects onto, where a vertex past a
+    sharp corner is held. The bounds are those of :func:`_vertex_hit`, widened by a rounding
+    margin, so the set is a superset. Returns a bool scalar."""
+    px, py, y_next, ex, ey, length, cap, vmask = rows
+    vmask = vmask > 0.5
+    dx, dy = x[0] - px, x[1] - py
+    depth = -ey * dx + ex * dy  # nu . d with nu = perp(e), as _vertex_hit computes it
+    t = ex * dx + ey * dy
+    valid = valid_a & vmask
+    tol = _ON_EDGE * length
+    off = t - jnp.clip(t, 0.0, length)
     dist2 = jnp.where(valid, depth**2 + off**2, jnp.inf)
     reach2 = (1.0 + 1e-6) * jnp.maximum(gap**2, (2.0 * tol) ** 2)
     close = jnp.any(dist2 <= reach2)
     if config.narrow_phase == "convex":
-        within = jnp.all(jnp.where(wb.vmask, depth >= 0.0, True))
+        within = jnp.all(jnp.where(vmask, depth >= 0.0, True))
     else:
-        within = _inside(x, depth, wb)
+        within = _inside(x[1], depth, py, y_next, vmask)
     keep = within | close
     if config.edge_choice == "exit":
-        cap = jnp.inf if config.narrow_phase == "convex" else wb.depth + tol
-        over = (t >= -2.0 * tol) & (t <= wb.length + 2.0 * tol)
-        keep |= jnp.any(valid & over & (depth > 0.5 * tol) & (depth <= cap))
+        over = (t >= -2.0 * tol) & (t <= length + 2.0 * tol)
+        keep |= jnp.any(valid & over & (depth > 0.5 * tol) & (depth <= cap + tol))
     return valid_a & keep
+
+
+def _columns(*tables) -> Float[Array, "bodies C V"]:
+    """Per-body tables ``(bodies, V)`` or ``(bodies, V, 2)`` (as two columns) stacked into one
+    ``(bodies, C, V)`` array, the booleans as 0/1: a candidate gathers its other body with
+    one row gather. Each column is a contiguous run of ``V`` (stacking along the last axis
+    instead is several times slower to build on CPU)."""
+    cols = []
+    for a in tables:
+        a = a.astype(tables[0].dtype)
+        cols += [a[..., 0], a[..., 1]] if a.ndim == 3 else [a]
+    return jnp.stack(cols, axis=1)
+
+
+def _near_table(world: WorldShapes, config: PhysicsConfig) -> Float[Array, "bodies 8 V"]:
+    """What :func:`_may_act` reads of each body (:func:`_columns`): ``p`` (2), ``y_next``,
+    ``e`` (2), ``length``, the zone cap (``depth``; ``inf`` for ``"convex"``) and ``vmask``;
+    a narrower gather than :func:`_edge_table`'s."""
+    cap = jnp.full_like(world.depth, jnp.inf) if config.narrow_phase == "convex" else world.depth
+    return _columns(world.p, world.y_next, world.e, world.length, cap, world.vmask)
 
 
 def _last(valid: Bool[Array, " K"]) -> Int[Array, ""]:
@@ -571,24 +595,23 @@ def _last(valid: Bool[Array, " K"]) -> Int[Array, ""]:
     return jnp.max(jnp.where(valid, jnp.arange(1, valid.shape[0] + 1, dtype=jnp.int32), 0))
 
 
-def _edge_table(world: WorldShapes) -> Float[Array, "bodies V 18"]:
-    """The edge tables of every body side by side (the booleans as 0/1), so a candidate
-    gathers its other body with one row gather instead of ten."""
-    flag = lambda a: a.astype(world.p.dtype)[..., None]
-    scalar = lambda a: a[..., None]
-    parts = (world.p, world.p_next, world.e, world.nu, world.b, world.b_next)
-    extra = (scalar(world.length), scalar(world.depth))
-    flags = (flag(world.convex), flag(world.convex_next), flag(world.vmask))
-    reach = jnp.broadcast_to(world.reach[:, None, :], world.length.shape + (1,))
-    return jnp.concatenate(parts + extra + flags + (reach,), axis=-1)
+def _edge_table(world: WorldShapes) -> Float[Array, "bodies 15 V"]:
+    """The edge tables of every body (:func:`_columns`)."""
+    reach = jnp.broadcast_to(world.reach, world.length.shape)
+    return _columns(
+        world.p, world.y_next, world.e, world.b, world.b_next, world.length, world.depth,
+        world.convex, world.convex_next, world.vmask, reach,
+    )  # fmt: skip
 
 
-def _from_table(rows: Float[Array, "V 18"]) -> WorldShapes:
-    """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows."""
+def _from_table(rows: Float[Array, "15 V"]) -> WorldShapes:
+    """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows (``nu``
+    recomputed from ``e``: exact)."""
+    pair = lambda k: jnp.stack([rows[k], rows[k + 1]], -1)
     return WorldShapes(
-        p=rows[:, 0:2], p_next=rows[:, 2:4], e=rows[:, 4:6], nu=rows[:, 6:8], b=rows[:, 8:10],
-        b_next=rows[:, 10:12], length=rows[:, 12], depth=rows[:, 13], convex=rows[:, 14] > 0.5,
-        convex_next=rows[:, 15] > 0.5, vmask=rows[:, 16] > 0.5, reach=rows[0, 17:18],
+        p=pair(0), y_next=rows[2], e=pair(3), nu=jnp.stack([-rows[4], rows[3]], -1), b=pair(5),
+        b_next=pair(7), length=rows[9], depth=rows[10], convex=rows[11] > 0.5,
+        convex_next=rows[12] > 0.5, vmask=rows[13] > 0.5, reach=rows[14, 0:1],
     )  # fmt: skip
 
 
