@@ -532,7 +532,7 @@ def candidate_hits(
         owner_, other_, vertex_ = owner[r], other[r], vertex[r]
         x, valid_a = vertex_of(owner_, vertex_, keep[r])
         b_a, e_a = world.b[owner_, vertex_], world.e[owner_, vertex_]
-        rows = _from_table(table[other_])  # one gather of (15, V) rows
+        rows = _from_table(table[other_])  # one gather of (17, V) rows
         lengths_a = lengths[owner_, vertex_]
         return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first[r], True)
 
@@ -595,23 +595,24 @@ def _last(valid: Bool[Array, " K"]) -> Int[Array, ""]:
     return jnp.max(jnp.where(valid, jnp.arange(1, valid.shape[0] + 1, dtype=jnp.int32), 0))
 
 
-def _edge_table(world: WorldShapes) -> Float[Array, "bodies 15 V"]:
-    """The edge tables of every body (:func:`_columns`)."""
+def _edge_table(world: WorldShapes) -> Float[Array, "bodies 17 V"]:
+    """The edge tables of every body (:func:`_columns`). ``nu`` is stored, not recomputed
+    from ``e`` where it is read: the depths then round as in :func:`pair_hits`, bit for bit
+    (an expression fused with its consumer may be contracted differently)."""
     reach = jnp.broadcast_to(world.reach, world.length.shape)
     return _columns(
-        world.p, world.y_next, world.e, world.b, world.b_next, world.length, world.depth,
-        world.convex, world.convex_next, world.vmask, reach,
+        world.p, world.y_next, world.e, world.nu, world.b, world.b_next, world.length,
+        world.depth, world.convex, world.convex_next, world.vmask, reach,
     )  # fmt: skip
 
 
-def _from_table(rows: Float[Array, "15 V"]) -> WorldShapes:
-    """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows (``nu``
-    recomputed from ``e``: exact)."""
+def _from_table(rows: Float[Array, "17 V"]) -> WorldShapes:
+    """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows."""
     pair = lambda k: jnp.stack([rows[k], rows[k + 1]], -1)
     return WorldShapes(
-        p=pair(0), y_next=rows[2], e=pair(3), nu=jnp.stack([-rows[4], rows[3]], -1), b=pair(5),
-        b_next=pair(7), length=rows[9], depth=rows[10], convex=rows[11] > 0.5,
-        convex_next=rows[12] > 0.5, vmask=rows[13] > 0.5, reach=rows[14, 0:1],
+        p=pair(0), y_next=rows[2], e=pair(3), nu=pair(5), b=pair(7), b_next=pair(9),
+        length=rows[11], depth=rows[12], convex=rows[13] > 0.5, convex_next=rows[14] > 0.5,
+        vmask=rows[15] > 0.5, reach=rows[16, 0:1],
     )  # fmt: skip
 
 
