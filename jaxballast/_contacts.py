@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._broadphase import Pairs, cell_list_pairs
-from ._compact import nonzero as _nonzero
+from ._buffers import nonzero as _nonzero
 from ._forces import ContactForces, ContactList, contact_forces
 from ._geometry import rotate
 from ._narrowphase import (
@@ -173,14 +173,18 @@ def all_pairs(scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState):
     return idx, jnp.concatenate([cs.pairs.mask, near])
 
 
-def _candidates(scene: Scene, world: WorldShapes, cs: ContactState, mask) -> Bool[Array, "P 2 V"]:
-    """:func:`vertex_candidates` of the rows of :func:`all_pairs` (``mask`` its mask): the
-    grain-boundary rows by broadcasting every grain against every boundary, without gathers."""
+def _candidates(
+    scene: Scene, world: WorldShapes, cs: ContactState, mask
+) -> tuple[Bool[Array, "P 2 V"], ...]:
+    """:func:`vertex_candidates` of the rows of :func:`all_pairs` (``mask`` its mask), as the
+    grain-grain rows and the grain-boundary rows apart (their concatenation is the slot mask;
+    :func:`_nonzero` takes the parts): the grain-boundary rows by broadcasting every grain
+    against every boundary, without gathers."""
     g, nb = scene.n_grains, scene.n_boundaries
     gap = scene.capacity.gap
     gg = vertex_candidates(world, cs.pairs.idx, cs.pairs.mask, gap)
     if nb == 0:
-        return gg
+        return (gg,)
     lo, hi = bounding_boxes(world, gap)
     p, valid = world.p, world.vmask
 
@@ -195,7 +199,7 @@ def _candidates(scene: Scene, world: WorldShapes, cs: ContactState, mask) -> Boo
     bound_in_grain = in_box(p[None, g:], lo[:g, None, None], hi[:g, None, None]) & valid[None, g:]
     gb = jnp.stack([grain_in_bound, bound_in_grain], axis=2)  # (G, B, 2, V)
     gb = gb.reshape(g * nb, 2, -1) & mask[cs.pairs.idx.shape[0] :, None, None]
-    return jnp.concatenate([gg, gb])
+    return gg, gb
 
 
 def detect(
@@ -218,7 +222,7 @@ def detect(
     idx, mask = all_pairs(scene, q_all, cs)
     world = to_world(scene.shapes, q_all)
     cand = _candidates(scene, world, cs, mask)
-    n_slots = cand.size
+    n_slots = sum(c.size for c in cand)
     nv = scene.shapes.max_vertices
     cand_slot = _nonzero(cand, scene.capacity.candidate_capacity)
     cand_in = cand_slot < n_slots
@@ -241,7 +245,7 @@ def detect(
         edge=edge, mask=in_list, xi=xi, pair=jnp.where(in_list, pair, -1), slot=slot,
         touching=in_list & (hits.depth[r] > 0.0),
     )  # fmt: skip
-    flags = _contact_flags(cs.flags, hits, jnp.sum(cand))
+    flags = _contact_flags(cs.flags, hits, sum(jnp.sum(c, dtype=jnp.int32) for c in cand))
     return found, eqx.tree_at(lambda c: c.flags, cs, flags)
 
 

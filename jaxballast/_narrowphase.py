@@ -61,7 +61,9 @@ costs one ``(V, V)`` table.
 The stepping path does not test every slot: :func:`vertex_candidates` keeps the vertices that
 lie in the other body's (slightly grown) bounding box, the only ones that can be inside it, and
 :func:`candidate_hits` runs the same per-vertex test (:func:`_vertex_hit`) on that compact list
-only, giving those slots the numbers :func:`pair_hits` would (all other slots are zero).
+only, giving those slots the numbers :func:`pair_hits` would (all other slots are zero). Past
+one block of candidates it first keeps, by a cheap test, the candidates that can be active or
+deep (:func:`_may_act`), and runs the full test on those.
 
 The method is the sensitivity-zone vertex-in-polygon test described above.
 """
@@ -73,7 +75,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._compact import nonzero
+from ._buffers import nonzero
 from ._config import PhysicsConfig
 from ._geometry import Shapes, rotate
 

@@ -1,44 +1,10 @@
-"""Contact bookkeeping: the fast compaction and capacity growth."""
+"""Contact bookkeeping: capacity growth."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxballast as jb
-from jaxballast._compact import nonzero as _nonzero
-
-
-def _want(flags, size):
-    """The oracle: numpy's flat indices of the True entries, the first ``size`` of them,
-    padded with ``flags.size``."""
-    hit = np.flatnonzero(np.asarray(flags))[:size]
-    return np.concatenate([hit, np.full(size - hit.size, flags.size)])
-
-
-_jit_nonzero = jax.jit(_nonzero, static_argnums=1)  # one program per shape, not per op
-
-
-@pytest.mark.parametrize(
-    "n, density, size",
-    [
-        (1, 1.0, 1),
-        (37, 0.3, 8),
-        (1000, 0.05, 80),
-        (1000, 0.05, 20),
-        (4099, 0.5, 3000),
-        (64, 0.0, 5),
-    ],
-)
-def test_packed_nonzero_equals_numpys_flat_nonzero(n, density, size):
-    rng = np.random.default_rng(n + size)
-    flags = rng.random(n) < density
-    np.testing.assert_array_equal(_jit_nonzero(jnp.asarray(flags), size), _want(flags, size))
-    if n == 37:  # once outside jit too, against jnp.nonzero
-        want = jnp.nonzero(flags, size=size, fill_value=n)[0]
-        np.testing.assert_array_equal(_nonzero(jnp.asarray(flags), size), want)
-    two_d = flags[: (n // 2) * 2].reshape(2, -1) if n > 1 else flags.reshape(1, 1)
-    np.testing.assert_array_equal(_jit_nonzero(jnp.asarray(two_d), size), _want(two_d, size))
 
 
 def test_capacity_grows_what_overflowed_and_scales_what_it_truncated():

@@ -1,4 +1,4 @@
-"""Stream compaction for fixed-capacity buffers: the indices of the set entries of a mask.
+"""Fixed-capacity buffers: the indices of the set entries of a mask (stream compaction).
 
 Used wherever a long mask (candidate slots, active contacts, kept candidates) becomes a short
 list of a static capacity; entries past the capacity are cut (the caller compares the count
@@ -16,7 +16,9 @@ __all__ = ["nonzero"]
 _BITS_PER_ROW = 24
 
 
-def nonzero(flags: Bool[Array, "..."], size: int) -> Int[Array, " size"]:
+def nonzero(
+    flags: Bool[Array, "..."] | tuple[Bool[Array, "..."], ...], size: int
+) -> Int[Array, " size"]:
     """``jnp.nonzero(flags.reshape(-1), size=size, fill_value=flags.size)[0]``: the flat
     indices of the first ``size`` True entries in increasing order, padded with ``flags.size``.
 
@@ -24,15 +26,42 @@ def nonzero(flags: Bool[Array, "..."], size: int) -> Int[Array, " size"]:
     over every entry: the entries are packed ``W`` to a row as the bits of one int32, the
     rows' popcounts get a cumulative sum, and each output binary-searches its row and picks
     its bit there.
+
+    ``flags`` may be a tuple of masks with the same trailing shape, of at most 31 entries
+    (e.g. ``(P1, 2, V)`` and ``(P2, 2, V)``): the indices are those of their concatenation
+    along the first axis, without building it (each row of the trailing shape packs into one
+    int32 where it lies).
     """
+    if isinstance(flags, tuple):
+        width = 1
+        for d in flags[0].shape[1:]:
+            width *= d
+        if not 0 < width <= 31:
+            return nonzero(jnp.concatenate([f.reshape(-1) for f in flags]), size)
+        parts = [f.reshape(-1, width) for f in flags]
+        n = sum(p.size for p in parts)
+        bits = jnp.concatenate([_pack(p) for p in parts])
+        return _select(bits, width, n, size)
     n, width = flags.size, _BITS_PER_ROW
     if n == 0:
         return jnp.full(size, n, jnp.int32)
     rows = -(-n // width)
     flat = jnp.pad(flags.reshape(-1), (0, rows * width - n)).reshape(rows, width)
-    bits = jnp.sum(
-        flat.astype(jnp.int32) << jnp.arange(width, dtype=jnp.int32), axis=1, dtype=jnp.int32
-    )
+    return _select(_pack(flat), width, n, size)
+
+
+def _pack(flat: Bool[Array, "rows W"]) -> Int[Array, " rows"]:
+    """Each row's entries as the bits of one int32 (entry c at bit c)."""
+    shifts = jnp.arange(flat.shape[1], dtype=jnp.int32)
+    return jnp.sum(flat.astype(jnp.int32) << shifts, axis=1, dtype=jnp.int32)
+
+
+def _select(bits: Int[Array, " rows"], width: int, n: int, size: int) -> Int[Array, " size"]:
+    """The flat indices ``row * width + column`` of the first ``size`` set bits of ``bits``
+    in order, padded with ``n``."""
+    rows = bits.shape[0]
+    if rows == 0:
+        return jnp.full(size, n, jnp.int32)
     per_row = jax.lax.population_count(bits)
     upto = jnp.cumsum(per_row, dtype=jnp.int32)
     k = jnp.arange(1, size + 1, dtype=jnp.int32)
@@ -47,5 +76,4 @@ def nonzero(flags: Bool[Array, "..."], size: int) -> Int[Array, " size"]:
         mid = (lo + hi) // 2
         enough = jax.lax.population_count(b & ((2 << mid) - 1)) >= need
         lo, hi = jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
-    col = lo
-    return jnp.where(row < rows, r * width + col, n).astype(jnp.int32)
+    return jnp.where(row < rows, r * width + lo, n).astype(jnp.int32)
