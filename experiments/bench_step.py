@@ -336,6 +336,7 @@ def profile(scene, state, dt, repeats) -> list[dict]:
 
     hits = hits_of(world, idx, cand_slot)
     cf, _ = C.update_contacts(scene, q_all, v_all, cs, h)
+    found, _ = C.detect(scene, q_all, cs)
     stages = {
         "refresh_pairs (no rebuild)": (lambda q, c: C.refresh_pairs(scene, q, c), (state.q, cs)),
         "neighbour list build (on rebuild)": (lambda q: C._build_pairs(scene, q), (state.q,)),
@@ -350,22 +351,7 @@ def profile(scene, state, dt, repeats) -> list[dict]:
         ),
         "contact_forces": (
             lambda q, v: F.contact_forces(
-                scene.shapes,
-                scene.params,
-                scene.config,
-                q,
-                v,
-                F.ContactList(
-                    cf.body_a,
-                    cf.body_b,
-                    jnp.zeros_like(cf.body_a),
-                    jnp.zeros_like(cf.body_a),
-                    cf.mask,
-                    cf.xi,
-                    cf.pair,
-                    jnp.zeros_like(cf.body_a),
-                ),
-                h,
+                scene.shapes, scene.params, scene.config, q, v, found, h
             ),  # fmt: skip
             (q_all, v_all),
         ),
@@ -374,7 +360,10 @@ def profile(scene, state, dt, repeats) -> list[dict]:
             lambda q, v, c: C.update_contacts(scene, q, v, c, h),
             (q_all, v_all, cs),
         ),
-        "loads": (lambda q, v, c: D.loads(scene, 0.0, q, v, c, h), (state.q, state.v, cs)),
+        "fresh_loads (detection + forces + loads)": (
+            lambda q, v, c: D.fresh_loads(scene, 0.0, q, v, c, h)[0],
+            (state.q, state.v, cs),
+        ),
     }
     out = []
     for name, (fn, args) in stages.items():
