@@ -25,7 +25,7 @@ __all__ = [
     "vertex_tables",
     "pack_shapes",
     "world_vertices",
-    "rotation",
+    "rotate",
     "chamfer",
     "interior_angles",
 ]
@@ -313,12 +313,6 @@ def concat_shapes(a: Shapes, b: Shapes) -> Shapes:
         )
     keys = a.__dataclass_fields__
     return Shapes(**{k: jnp.concatenate([getattr(a, k), getattr(b, k)]) for k in keys})
-
-
-def rotation(phi: Float[Array, "..."]) -> Float[Array, "... 2 2"]:
-    """Rotation matrices ``R(phi)`` for angles ``phi`` (rad)."""
-    c, s = jnp.cos(phi), jnp.sin(phi)
-    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
 
 def rotate(phi: Float[Array, "..."], a: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
