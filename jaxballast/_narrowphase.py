@@ -508,17 +508,15 @@ def candidate_hits(
     def vertex_of(owner, vertex, valid):
         return world.p[owner, vertex], world.vmask[owner, vertex] & valid
 
+    def full(owner, other, vertex, valid, first):  # one row's full test
+        x, valid_a = vertex_of(owner, vertex, valid)
+        b_a, e_a = world.b[owner, vertex], world.e[owner, vertex]
+        rows = _from_table(table[other])  # one gather of (17, V) rows
+        lengths_a = lengths[owner, vertex]
+        return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first, True)
+
     if n_rows <= _BLOCK:  # one block: the full test on every row (a smaller program)
-
-        def each(args):
-            owner, other, vertex, valid, first = args
-            x, valid_a = vertex_of(owner, vertex, valid)
-            b_a, e_a = world.b[owner, vertex], world.e[owner, vertex]
-            rows = _from_table(table[other])
-            lengths_a = lengths[owner, vertex]
-            return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first, True)
-
-        return jax.vmap(each)((owner, other, vertex, valid, first)).masked(valid)
+        return jax.vmap(full)(owner, other, vertex, valid, first).masked(valid)
 
     near_table = _near_table(world, config)
 
@@ -529,15 +527,7 @@ def candidate_hits(
 
     keep = _in_blocks(near, (owner, other, vertex, valid), _last(valid))
     row = nonzero(keep, n_rows)  # the kept rows first, in order; then n_rows
-
-    def one(r):
-        owner_, other_, vertex_ = owner[r], other[r], vertex[r]
-        x, valid_a = vertex_of(owner_, vertex_, keep[r])
-        b_a, e_a = world.b[owner_, vertex_], world.e[owner_, vertex_]
-        rows = _from_table(table[other_])  # one gather of (17, V) rows
-        lengths_a = lengths[owner_, vertex_]
-        return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, rows, config, gap, first[r], True)
-
+    one = lambda r: full(owner[r], other[r], vertex[r], keep[r], first[r])
     safe = jnp.minimum(row, n_rows - 1)
     hits = _in_blocks(one, safe, jnp.sum(keep, dtype=jnp.int32))
     back = lambda a: jnp.zeros_like(a).at[row].set(a, mode="drop", unique_indices=True)

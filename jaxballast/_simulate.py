@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import warnings
 
 import diffrax
@@ -1077,6 +1078,11 @@ def stable_step(
     This is a *stability* limit, not an accuracy target: at this step the clipped
     restitution of a damped impact is well below its closed form (tests measure it).
     """
+    if safety is not None and not (
+        isinstance(safety, numbers.Real) and not isinstance(safety, bool)
+        and math.isfinite(safety) and safety > 0
+    ):  # fmt: skip
+        raise ValueError(f"stable_step: safety must be a finite number > 0 or None; got {safety!r}")
     if isinstance(scene_or_params, Scene):
         scene = scene_or_params
         params, shapes, n_grains = scene.params, scene.shapes, scene.n_grains

@@ -15,7 +15,7 @@ def _want(flags, size):
     return np.concatenate([hit, np.full(size - hit.size, flags.size)])
 
 
-_jitnonzero = jax.jit(nonzero, static_argnums=1)  # one program per shape, not per op
+_jit_nonzero = jax.jit(nonzero, static_argnums=1)  # one program per shape, not per op
 
 
 @pytest.mark.parametrize(
@@ -29,15 +29,15 @@ _jitnonzero = jax.jit(nonzero, static_argnums=1)  # one program per shape, not p
         (64, 0.0, 5),
     ],
 )
-def test_packednonzero_equals_numpys_flatnonzero(n, density, size):
+def test_packed_nonzero_equals_numpys_flat_nonzero(n, density, size):
     rng = np.random.default_rng(n + size)
     flags = rng.random(n) < density
-    np.testing.assert_array_equal(_jitnonzero(jnp.asarray(flags), size), _want(flags, size))
+    np.testing.assert_array_equal(_jit_nonzero(jnp.asarray(flags), size), _want(flags, size))
     if n == 37:  # once outside jit too, against jnp.nonzero
         want = jnp.nonzero(flags, size=size, fill_value=n)[0]
         np.testing.assert_array_equal(nonzero(jnp.asarray(flags), size), want)
     two_d = flags[: (n // 2) * 2].reshape(2, -1) if n > 1 else flags.reshape(1, 1)
-    np.testing.assert_array_equal(_jitnonzero(jnp.asarray(two_d), size), _want(two_d, size))
+    np.testing.assert_array_equal(_jit_nonzero(jnp.asarray(two_d), size), _want(two_d, size))
 
 
 @pytest.mark.parametrize("rows, width, size", [((300, 0, 41), 18, 200), ((5, 7), 31, 30),
@@ -48,5 +48,5 @@ def test_nonzero_of_parts_is_that_of_their_concatenation(rows, width, size):
     rng = np.random.default_rng(width)
     trail = (2, width // 2) if width % 2 == 0 else (width,)
     parts = tuple(rng.random((r, *trail)) < 0.2 for r in rows)
-    got = jax.jit(nonzero, static_argnums=1)(tuple(map(jnp.asarray, parts)), size)
+    got = _jit_nonzero(tuple(map(jnp.asarray, parts)), size)
     np.testing.assert_array_equal(got, _want(np.concatenate(parts), size))

@@ -96,6 +96,9 @@ def test_the_stable_step_drops_the_damping_and_bad_choices_are_refused():
     assert ratio == pytest.approx(1.0 / (np.sqrt(1.0 + BETA**2) - BETA), rel=1e-9)  # 2.83
     with pytest.raises(ValueError, match="SemiImplicitEuler.dashpot must be"):
         jb.SemiImplicitEuler(dashpot="trapezoidal")
+    for bad in (0.0, -0.5, float("nan"), "0.5", True):
+        with pytest.raises(ValueError, match="stable_step: safety must be"):
+            jb.stable_step(scene, safety=bad)
     _, st = _bounce(0.3)
     h = 0.95 * bound
     with pytest.raises(jb.SimulationError, match="above the stable step"):
