@@ -71,9 +71,14 @@ def _select(bits: Int[Array, " rows"], width: int, n: int, size: int) -> Int[Arr
     # the column of the need-th set bit: the smallest c with bits 0..c holding `need` set
     # bits, by bisection over the columns
     b = bits[r]
-    lo, hi = jnp.zeros_like(need), jnp.full_like(need, width - 1)
-    for _ in range((width - 1).bit_length()):
-        mid = (lo + hi) // 2
+
+    def halve(_, bounds):
+        lo, hi = bounds
+        mid = (lo + hi) >> 1  # (lo + hi) // 2 (>= 0), in fewer operations
         enough = jax.lax.population_count(b & ((2 << mid) - 1)) >= need
-        lo, hi = jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
+        return jnp.where(enough, lo, mid + 1), jnp.where(enough, mid, hi)
+
+    # a loop, not unrolled: XLA would copy an unrolled search into every consumer's fusion
+    bounds = (jnp.zeros_like(need), jnp.full_like(need, width - 1))
+    lo, _ = jax.lax.fori_loop(0, (width - 1).bit_length(), halve, bounds)
     return jnp.where(row < rows, r * width + lo, n).astype(jnp.int32)

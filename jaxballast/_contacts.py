@@ -285,8 +285,12 @@ def update_contacts(
 
 
 def _split_slot(s, nv: int):
-    """``(pair, direction, vertex)`` of flat slots ``s = (pair * 2 + direction) * V + vertex``."""
-    return s // (2 * nv), (s // nv) % 2, s % nv
+    """``(pair, direction, vertex)`` of flat slots ``s = (pair * 2 + direction) * V + vertex``
+    (``s >= 0``: truncating division, which lowers to fewer operations than ``//``)."""
+    s = jnp.asarray(s)
+    div = lambda a, b: jax.lax.div(a, jnp.asarray(b, a.dtype))  # noqa: E731
+    rem = lambda a, b: jax.lax.rem(a, jnp.asarray(b, a.dtype))  # noqa: E731
+    return div(s, 2 * nv), rem(div(s, nv), 2), rem(s, nv)
 
 
 def _contact_flags(flags: Flags, hits, n_candidates) -> Flags:

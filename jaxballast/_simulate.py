@@ -37,6 +37,7 @@ from jaxtyping import Array, Float
 from . import metrics as _m
 from ._config import is_traced
 from ._contacts import Flags, init_contacts, overflowed, resize_contacts
+from ._diffrax_compat import short_clip_chain
 from ._dynamics import (
     accelerations,
     fresh_loads,
@@ -467,23 +468,24 @@ def _solve(
     meter = diffrax.NoProgressMeter()
     if progress:  # the bar's refresh interval in steps (0: no bar)
         meter = diffrax.TqdmProgressMeter(refresh_steps=progress)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(vector_field),
-        solver,
-        t0,
-        t1,
-        dt0 if adaptive else dt,
-        y0,
-        args=scene,
-        saveat=saveat,
-        stepsize_controller=diffrax.ConstantStepSize() if controller is None else controller,
-        max_steps=max_steps,
-        solver_state=solver.start(scene, state, dt) if grain else None,
-        event=_events(scene, t_origin, settle, grain),
-        throw=False,
-        adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
-        progress_meter=meter,
-    )
+    with short_clip_chain():  # the same values, a fifth less compile (see _diffrax_compat)
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(vector_field),
+            solver,
+            t0,
+            t1,
+            dt0 if adaptive else dt,
+            y0,
+            args=scene,
+            saveat=saveat,
+            stepsize_controller=diffrax.ConstantStepSize() if controller is None else controller,
+            max_steps=max_steps,
+            solver_state=solver.start(scene, state, dt) if grain else None,
+            event=_events(scene, t_origin, settle, grain),
+            throw=False,
+            adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
+            progress_meter=meter,
+        )
     return _solution(scene, solver, sol, n_saves, series, adaptive, grain)
 
 
