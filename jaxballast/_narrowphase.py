@@ -177,7 +177,7 @@ def _inside(y, depth, y0, y1, vmask):
     edge may go either way: callers treat it as on the boundary."""
     straddle = (y0 > y) != (y1 > y)
     hits = straddle & jnp.where(y1 > y0, depth > 0.0, depth < 0.0) & vmask
-    return (jnp.sum(hits) % 2) == 1
+    return (jnp.sum(hits, dtype=jnp.int32) & 1) == 1  # odd (& 1: fewer operations than % 2)
 
 
 def vertex_hits(
