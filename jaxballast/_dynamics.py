@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._contacts import ContactState, detect, evaluate
-from ._forces import ContactForces, ContactList, body_loads, dashpots
+from ._forces import ContactForces, ContactList, add_to_pairs, body_loads, dashpots
 from ._scene import Scene
 from ._state import Observed, ToolState
 
@@ -166,15 +166,15 @@ def dashpot_blocks(
     semi-definite; the other grain of a contact is not coupled (its block is its own)."""
     mu, d_t = dashpots(scene.shapes, scene.params, scene.config, cf)
     t = jnp.stack([-cf.normal[:, 1], cf.normal[:, 0]], -1)  # B's edge direction
-    out = jnp.zeros((scene.n_bodies, 3, 3), cf.force.dtype)
+    blocks = []
     for body in (cf.body_a, cf.body_b):
         arm = cf.point - q_all[body, :2]
         rows = [jnp.concatenate([d, (arm[:, 0] * d[:, 1] - arm[:, 1] * d[:, 0])[:, None]], 1)
                 for d in (cf.normal, t)]  # fmt: skip
         block = mu[:, None, None] * rows[0][:, :, None] * rows[0][:, None, :]
-        block = block + d_t[:, None, None] * rows[1][:, :, None] * rows[1][:, None, :]
-        out = out.at[body].add(block)
-    return out[: scene.n_grains]
+        blocks.append(block + d_t[:, None, None] * rows[1][:, :, None] * rows[1][:, None, :])
+    out = jnp.zeros((scene.n_bodies, 3, 3), cf.force.dtype)
+    return add_to_pairs(out, cf.body_a, cf.body_b, *blocks)[: scene.n_grains]
 
 
 def damped_accelerations(

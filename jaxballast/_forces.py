@@ -27,6 +27,7 @@ from ._config import Params, PhysicsConfig
 from ._geometry import Shapes, rotate
 
 __all__ = [
+    "add_to_pairs",
     "ContactList",
     "ContactForces",
     "contact_kinematics",
@@ -244,8 +245,14 @@ def body_loads(
     arm_b = cf.point - q[cf.body_b, :2]
     load_a = jnp.concatenate([fa, _cross(arm_a, fa)[:, None]], 1)
     load_b = jnp.concatenate([-fa, -_cross(arm_b, fa)[:, None]], 1)
-    out = jnp.zeros((n_bodies, 3), fa.dtype)
-    return out.at[cf.body_a].add(load_a).at[cf.body_b].add(load_b)
+    return add_to_pairs(jnp.zeros((n_bodies, 3), fa.dtype), cf.body_a, cf.body_b, load_a, load_b)
+
+
+def add_to_pairs(out, body_a, body_b, on_a, on_b):
+    """``out.at[body_a].add(on_a).at[body_b].add(on_b)`` as one scatter of both halves (the
+    same sums in the same order): two scatters made XLA compute their shared inputs twice,
+    once in each scatter's fusion."""
+    return out.at[jnp.concatenate([body_a, body_b])].add(jnp.concatenate([on_a, on_b]))
 
 
 def dashpots(

@@ -85,7 +85,7 @@ from .._dynamics import (
     observe,
     predict_tools,
 )
-from .._forces import ContactForces, ContactList, body_loads, contact_forces
+from .._forces import ContactForces, ContactList, add_to_pairs, body_loads, contact_forces
 from .._scene import Scene
 from .._state import Kin, Status, ToolState
 from ._base import GrainSolver, step_status
@@ -269,10 +269,9 @@ def _contact_blocks(scene: Scene, fc: ContactList, q_all, v_all, h):
         return own(jq), own(jv)
 
     kb, cb = jax.vmap(one)(fc)
-    total = lambda blk: (
-        jnp.zeros((scene.n_bodies, 3, 3), blk.dtype).at[fc.body_a].add(blk[:, 0])
-        .at[fc.body_b].add(blk[:, 1])
-    )  # fmt: skip
+    total = lambda blk: add_to_pairs(  # noqa: E731
+        jnp.zeros((scene.n_bodies, 3, 3), blk.dtype), fc.body_a, fc.body_b, blk[:, 0], blk[:, 1]
+    )
     return total(kb), total(cb)
 
 
