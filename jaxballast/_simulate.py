@@ -470,7 +470,7 @@ def _solve(
         meter = diffrax.TqdmProgressMeter(refresh_steps=progress)
     with short_clip_chain():  # the same values, a fifth less compile (see _diffrax_compat)
         sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(vector_field),
+            diffrax.ODETerm(_term_field(solver, adaptive)),
             solver,
             t0,
             t1,
@@ -487,6 +487,24 @@ def _solve(
             progress_meter=meter,
         )
     return _solution(scene, solver, sol, n_saves, series, adaptive, grain)
+
+
+def _term_field(solver, adaptive: bool):
+    """The vector field of the solve's ODE term: :func:`vector_field` where something
+    evaluates it (a reference solve's stages, an adaptive solve's first step), else
+    :func:`_unused_field`. A fixed-step solve with one of our own solvers never evaluates
+    it, but diffrax traces the term once to check its type, and tracing a contact search
+    from scratch there was 0.9 s of the 2.2 s that tracing a small explicit run took."""
+    return vector_field if adaptive or not isinstance(solver, GrainSolver) else _unused_field
+
+
+def _unused_field(t, y: Kin, scene: Scene) -> Kin:
+    """:func:`vector_field`'s structure with NaN rates: what the term of a solve whose solver
+    never evaluates it returns (were it ever used, the run would stop as non-finite)."""
+    nan = lambda a: jnp.full_like(a, jnp.nan)  # noqa: E731
+    tools = None if y.tools is None else ToolState(y.tools.v, nan(y.tools.v))
+    return Kin(y.v, nan(y.v), jnp.zeros_like(y.status), jax.tree_util.tree_map(
+        jnp.zeros_like, y.obs), tools)  # fmt: skip
 
 
 def vector_field(t, y: Kin, scene: Scene) -> Kin:

@@ -305,3 +305,23 @@ def test_porosity_grid_is_checked_before_any_work():
         jb.solve(scene, state, 0.01, DT, n_saves=5, series=True, porosity_grid=(2, 3))
     with pytest.raises(ValueError, match=r"porosity_grid must be \(ny, nx\)"):
         jb.simulate(scene, state, 0.01, DT, n_saves=5, series=True, porosity_grid=(0, 3))
+
+
+def test_a_term_no_solver_evaluates_carries_nan_rates_in_the_true_fields_structure():
+    """A fixed-step solve with our own solvers hands diffrax a term whose field is never
+    evaluated (diffrax only traces it for a type check): same structure, shapes and dtypes
+    as the contact-search field, NaN rates; the reference solver and adaptive solves keep
+    the true field (their stages and first step evaluate it)."""
+    scene, state = drop()
+    y = _simulate.Kin(state.q, state.v, encode_status(0).astype(state.q.dtype))
+    t = jnp.zeros((), state.q.dtype)
+    unused = _simulate._term_field(jb.SemiImplicitEuler(), False)
+    assert unused is _simulate._term_field(jb.Park(), False) is _simulate._unused_field
+    for solver, adaptive in ((jb.Park(), True), (diffrax.Kvaerno5(), False)):
+        assert _simulate._term_field(solver, adaptive) is _simulate.vector_field
+    true = jax.eval_shape(_simulate.vector_field, t, y, scene)
+    assert jax.tree.structure(unused(t, y, scene)) == jax.tree.structure(true)
+    assert jax.tree.map(lambda a: (a.shape, a.dtype), unused(t, y, scene)) == jax.tree.map(
+        lambda a: (a.shape, a.dtype), true
+    )
+    assert np.all(np.isnan(np.asarray(unused(t, y, scene).v)))
