@@ -288,9 +288,9 @@ def _split_slot(s, nv: int):
     """``(pair, direction, vertex)`` of flat slots ``s = (pair * 2 + direction) * V + vertex``
     (``s >= 0``: truncating division, which lowers to fewer operations than ``//``)."""
     s = jnp.asarray(s)
-    div = lambda a, b: jax.lax.div(a, jnp.asarray(b, a.dtype))  # noqa: E731
-    rem = lambda a, b: jax.lax.rem(a, jnp.asarray(b, a.dtype))  # noqa: E731
-    return div(s, 2 * nv), rem(div(s, nv), 2), rem(s, nv)
+    pair_dir = jax.lax.div(s, jnp.asarray(nv, s.dtype))  # pair * 2 + direction
+    two = jnp.asarray(2, s.dtype)
+    return jax.lax.div(pair_dir, two), jax.lax.rem(pair_dir, two), s - pair_dir * nv
 
 
 def _contact_flags(flags: Flags, hits, n_candidates) -> Flags:

@@ -493,8 +493,8 @@ def _term_field(solver, adaptive: bool):
     """The vector field of the solve's ODE term: :func:`vector_field` where something
     evaluates it (a reference solve's stages, an adaptive solve's first step), else
     :func:`_unused_field`. A fixed-step solve with one of our own solvers never evaluates
-    it, but diffrax traces the term once to check its type, and tracing a contact search
-    from scratch there was 0.9 s of the 2.2 s that tracing a small explicit run took."""
+    it, but diffrax traces the term once to check its type; tracing a contact search from
+    scratch there cost a small explicit run a tenth of its tracing and lowering."""
     return vector_field if adaptive or not isinstance(solver, GrainSolver) else _unused_field
 
 
@@ -503,8 +503,8 @@ def _unused_field(t, y: Kin, scene: Scene) -> Kin:
     never evaluates it returns (were it ever used, the run would stop as non-finite)."""
     nan = lambda a: jnp.full_like(a, jnp.nan)  # noqa: E731
     tools = None if y.tools is None else ToolState(y.tools.v, nan(y.tools.v))
-    return Kin(y.v, nan(y.v), jnp.zeros_like(y.status), jax.tree_util.tree_map(
-        jnp.zeros_like, y.obs), tools)  # fmt: skip
+    obs = jax.tree_util.tree_map(jnp.zeros_like, y.obs)
+    return Kin(y.v, nan(y.v), jnp.zeros_like(y.status), obs, tools)
 
 
 def vector_field(t, y: Kin, scene: Scene) -> Kin:

@@ -319,9 +319,8 @@ def test_a_term_no_solver_evaluates_carries_nan_rates_in_the_true_fields_structu
     assert unused is _simulate._term_field(jb.Park(), False) is _simulate._unused_field
     for solver, adaptive in ((jb.Park(), True), (diffrax.Kvaerno5(), False)):
         assert _simulate._term_field(solver, adaptive) is _simulate.vector_field
-    true = jax.eval_shape(_simulate.vector_field, t, y, scene)
-    assert jax.tree.structure(unused(t, y, scene)) == jax.tree.structure(true)
-    assert jax.tree.map(lambda a: (a.shape, a.dtype), unused(t, y, scene)) == jax.tree.map(
-        lambda a: (a.shape, a.dtype), true
-    )
-    assert np.all(np.isnan(np.asarray(unused(t, y, scene).v)))
+    true, out = jax.eval_shape(_simulate.vector_field, t, y, scene), unused(t, y, scene)
+    assert jax.tree.structure(out) == jax.tree.structure(true)
+    kind = lambda a: (a.shape, a.dtype)  # noqa: E731
+    assert jax.tree.map(kind, out) == jax.tree.map(kind, true)
+    assert np.all(np.isnan(np.asarray(out.v)))
