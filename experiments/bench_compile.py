@@ -98,6 +98,8 @@ def main():
         return
     if args.repeats < 1:
         parser.error(f"--repeats must be >= 1; got {args.repeats}")
+    if args.src and not (pathlib.Path(args.src) / "jaxballast" / "__init__.py").is_file():
+        parser.error(f"--src must be a checkout holding jaxballast/; got {args.src!r}")
     env = dict(os.environ, JAX_ENABLE_COMPILATION_CACHE="false", EQX_ON_ERROR="nan")
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + args.xla_flags).strip()
     rows = []
