@@ -53,12 +53,15 @@ def _dot(a, b):
 
 
 def depth(qa, qb, rho_a, rho_b, e_b):
-    """Depth ``Delta = nu . (x - p)`` of A's vertex behind B's edge line, and the geometry."""
-    x = qa[:2] + rotate(qa[2], rho_a)
-    p = qb[:2] + rotate(qb[2], rho_b)
+    """Depth ``Delta = nu . (x - p)`` of A's vertex behind B's edge line, and the geometry.
+    ``x - p`` is summed as ``(c_A - c_B) + (r_A - r_B)`` (centroids first, then the rotated
+    offsets): numbers of a grain's size, not of the world coordinates, which in float32 round
+    at about the depth of a resting contact a few metres from the origin."""
+    r_a = rotate(qa[2], rho_a)
     e = rotate(qb[2], e_b)
     nu = _perp(e)
-    return _dot(nu, x - p), (x, e)
+    d = (qa[:2] - qb[:2]) + (r_a - rotate(qb[2], rho_b))
+    return _dot(nu, d), (qa[:2] + r_a, e)
 
 
 def contact_kinematics(qa, qb, va, vb, rho_a, rho_b, e_b):

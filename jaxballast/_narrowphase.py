@@ -1,6 +1,6 @@
 r"""Sensitivity-zone narrow phase: which vertex of one polygon is inside the other, and how deep.
 
-For a vertex ``x`` of body A and edge ``k`` of body B (world frame, ``d = x - p_k``):
+For a vertex ``x`` of body A and edge ``k`` of body B (``d = x - p_k``, world axes):
 
 - depth ``d^e_k = nu_k . d`` with ``nu_k = perp(e_k)`` the inward normal;
 - start bound ``b_k x d >= 0`` at a convex vertex k (the bisector), ``e_k . d >= 0`` at a
@@ -45,7 +45,8 @@ takes a vertex as inside when every edge depth is ``>= 0`` (no zone cap).
   the first edge), so a vertex on a bisector is never counted twice (``"convex"``: the
   smallest depth).
 
-**On the boundary.** A vertex within ``1e-9`` of an edge length of B's boundary counts as
+**On the boundary.** A vertex within the boundary tolerance (``1e-9`` of an edge length in
+float64; see below) of B's boundary counts as
 inside when A is the first body of its pair and as neither inside nor approaching when it
 is the second: for exactly aligned faces (every corner of the overlap on the other body's
 boundary, inside or not by rounding) the pair then has the same two contacts as when the
@@ -54,6 +55,15 @@ faces are slightly offset, in any orientation.
 **Approaching.** A vertex outside B within ``gap`` (``Capacity.gap``) of its boundary is
 listed behind the edge it faces (the smallest ``|Delta_k| + 2 (distance past the edge's
 ends)``) at its negative depth; the force law gives it no force until it touches.
+
+**In B's frame.** Every test reads positions relative to B's centroid: ``x - c_B = r_A +
+(c_A - c_B)`` and ``p_k - c_B = r_B``, with ``r`` a vertex's rotated body-frame offset and
+``c`` a centroid. The difference of the centroids comes first, so the numbers compared are
+of the size of a grain, not of the world coordinates: in float32 a pile a few metres from
+the origin rounds its world coordinates at about ``1e-7`` m, the order of a resting
+contact's depth, while a grain's offsets round about a hundred times finer. The boundary
+tolerance is ``max(1e-9, 4 eps)`` of an edge's length (``eps`` the dtype's machine epsilon),
+so in float32 too it covers the rounding of these offsets.
 
 Everything is vmapped over pairs, both directions and all vertices; an ordered pair (A, B)
 costs one ``(V, V)`` table.
@@ -88,13 +98,18 @@ __all__ = [
 class WorldShapes(eqx.Module):
     """Vertex tables rotated into the world frame for the current poses (one per body).
 
-    Shapes: ``p``, ``e``, ``nu``, ``b``, ``b_next`` ``(bodies, V, 2)``; ``y_next`` ``(bodies,
-    V)`` the y of each edge's end (the next valid vertex's); the scalar tables are
+    Shapes: ``p`` (world vertices), ``r`` (the same relative to the body's centroid, rotated
+    but not translated: ``p = r + c``), ``e``, ``nu``, ``b``, ``b_next`` ``(bodies, V, 2)``;
+    ``c`` ``(bodies, 2)`` the centroids; ``y_next`` ``(bodies, V)`` the y of each edge's end
+    (the next valid vertex's) relative to the centroid, as ``r``; the scalar tables are
     those of :class:`Shapes`; ``reach`` ``(bodies, 1)`` (m) how far outside the body a vertex
     held past one of its acute corners can lie (:func:`_reach`; the same in every pose).
+    The pair tests read ``r`` and ``c`` (see the module notes); ``p`` is for world boxes.
     """
 
     p: Float[Array, "bodies V 2"]
+    r: Float[Array, "bodies V 2"]
+    c: Float[Array, "bodies 2"]
     y_next: Float[Array, "bodies V"]
     e: Float[Array, "bodies V 2"]
     nu: Float[Array, "bodies V 2"]
@@ -112,10 +127,12 @@ def to_world(shapes: Shapes, q: Float[Array, "bodies 3"]) -> WorldShapes:
     """Rotate and translate the vertex tables of every body to poses ``q = (x, y, phi)``."""
     turn = lambda a: rotate(q[:, 2, None], a)
     e = turn(shapes.e)
-    p = turn(shapes.rho) + q[:, None, :2]
+    r = turn(shapes.rho)
     return WorldShapes(
-        p=p,
-        y_next=jnp.take_along_axis(p[..., 1], _next(shapes.vmask), axis=-1),
+        p=r + q[:, None, :2],
+        r=r,
+        c=q[:, :2],
+        y_next=jnp.take_along_axis(r[..., 1], _next(shapes.vmask), axis=-1),
         e=e,
         nu=jnp.stack([-e[..., 1], e[..., 0]], -1),
         b=turn(shapes.bisector),
@@ -199,7 +216,13 @@ def vertex_hits(
         return _vertex_hit(x, b_a, e_a, lengths_a, valid_a, wb, config, gap, on_boundary)
 
     lengths = jnp.stack([wa.length, _incoming_lengths(wa.length, wa.vmask)], axis=-1)
-    return jax.vmap(one)(wa.p, wa.b, wa.e, lengths, wa.vmask)
+    return jax.vmap(one)(_offset(wa.r, wa.c, wb.c), wa.b, wa.e, lengths, wa.vmask)
+
+
+def _offset(r_a, c_a, c_b):
+    """A's vertices ``r_a (..., 2)`` (relative to its centroid ``c_a (2,)``) relative to B's
+    centroid ``c_b (2,)``: the centroids' difference first (see the module notes)."""
+    return r_a + (c_a - c_b)
 
 
 def _next(vmask: Bool[Array, "... V"]) -> Int[Array, "... V"]:
@@ -225,8 +248,14 @@ def _incoming_lengths(length: Float[Array, "... V"], vmask: Bool[Array, "... V"]
 
 # Geometric tolerance as a fraction of each edge's length: a vertex this close to B's
 # boundary counts as on it (inside), so a configuration of exactly collinear faces does not
-# depend on how the rounding of its world coordinates falls.
+# depend on how the rounding of its coordinates falls. At least four machine epsilons of the
+# dtype: the offsets the tests compare round at about one epsilon of a grain's size.
 _ON_EDGE = 1e-9
+
+
+def _on_edge(length):
+    """The boundary tolerance (m) of edges of lengths ``length`` (see :data:`_ON_EDGE`)."""
+    return max(_ON_EDGE, 4.0 * float(jnp.finfo(length.dtype).eps)) * length
 
 
 def _rays(b_a, e_a):
@@ -278,8 +307,9 @@ def _enters(s, n_dot, on_edge, lengths):
 
 
 def _in_box(x, wb: WorldShapes, gap):
-    """Whether ``x (2,)`` lies in B's grown bounding box (:func:`bounding_boxes`)."""
-    lo, hi = _box(wb.p, wb.vmask, wb.reach, gap)
+    """Whether ``x (2,)`` (relative to B's centroid) lies in B's grown bounding box
+    (:func:`bounding_boxes`)."""
+    lo, hi = _box(wb.r, wb.vmask, wb.reach, gap)
     return jnp.all((x >= lo) & (x <= hi))
 
 
@@ -295,18 +325,19 @@ def _vertex_hit(
     on_boundary=True,
     in_box=None,
 ) -> VertexHits:
-    """One vertex ``x (2,)`` of A, with its outer bisector ``b_a (2,)``, its outgoing edge
-    direction ``e_a (2,)``, the lengths ``(2,)`` of its outgoing and incoming edges (m) and
-    validity, against the ``V`` edges of B (tables ``(V, ...)``);
+    """One vertex ``x (2,)`` of A relative to B's centroid (:func:`_offset`), with its outer
+    bisector ``b_a (2,)``, its outgoing edge direction ``e_a (2,)``, the lengths ``(2,)`` of
+    its outgoing and incoming edges (m) and validity, against the ``V`` edges of B (tables
+    ``(V, ...)``, relative to B's centroid: ``r``, ``y_next``);
     `on_boundary` (bool): whether a vertex on B's boundary counts as inside; `in_box` (bool):
     whether the vertex is in B's grown box (:func:`bounding_boxes`; None: test it here; a
     candidate of :func:`vertex_candidates` is, by its selection)
     Returns a :class:`VertexHits` of scalars (see the module notes for the rules)."""
-    d = x[None, :] - wb.p  # (V, 2) from each edge start of B
+    d = x[None, :] - wb.r  # (V, 2) from each edge start of B
     depth = _dot(wb.nu, d)
     t = _dot(wb.e, d)
     valid = valid_a & wb.vmask
-    tol = _ON_EDGE * wb.length
+    tol = _on_edge(wb.length)
     off = t - jnp.clip(t, 0.0, wb.length)  # along-edge distance past the edge's ends
     dist2 = jnp.where(valid, depth**2 + off**2, jnp.inf)  # squared distance to each edge
     touching = jnp.any(dist2 <= tol**2)  # on B's boundary, up to rounding
@@ -314,7 +345,7 @@ def _vertex_hit(
         within = jnp.all(jnp.where(wb.vmask, depth >= 0.0, True))
         cap = jnp.full_like(depth, jnp.inf)
     else:
-        within = _inside(x[1], depth, wb.p[:, 1], wb.y_next, wb.vmask)
+        within = _inside(x[1], depth, wb.r[:, 1], wb.y_next, wb.vmask)
         cap = wb.depth
     inside = valid_a & jnp.where(touching, on_boundary, within)
     band = valid & (depth >= -tol) & (depth <= cap)
@@ -505,11 +536,12 @@ def candidate_hits(
     lengths = jnp.stack([world.length, _incoming_lengths(world.length, world.vmask)], axis=-1)
     n_rows = valid.shape[0]
 
-    def vertex_of(owner, vertex, valid):
-        return world.p[owner, vertex], world.vmask[owner, vertex] & valid
+    def vertex_of(owner, other, vertex, valid):  # relative to the other body's centroid
+        x = _offset(world.r[owner, vertex], world.c[owner], world.c[other])
+        return x, world.vmask[owner, vertex] & valid
 
     def full(owner, other, vertex, valid, first):  # one row's full test
-        x, valid_a = vertex_of(owner, vertex, valid)
+        x, valid_a = vertex_of(owner, other, vertex, valid)
         b_a, e_a = world.b[owner, vertex], world.e[owner, vertex]
         rows = _from_table(table[other])  # one gather of (17, V) rows
         lengths_a = lengths[owner, vertex]
@@ -522,7 +554,7 @@ def candidate_hits(
 
     def near(args):
         owner, other, vertex, valid = args
-        x, valid_a = vertex_of(owner, vertex, valid)
+        x, valid_a = vertex_of(owner, other, vertex, valid)
         return _may_act(x, valid_a, near_table[other], config, gap)
 
     keep = _in_blocks(near, (owner, other, vertex, valid), _last(valid))
@@ -535,7 +567,8 @@ def candidate_hits(
 
 
 def _may_act(x, valid_a, rows: Float[Array, "8 V"], config: PhysicsConfig, gap: float):
-    """Whether :func:`_vertex_hit` can find the vertex ``x (2,)`` active or deep against B
+    """Whether :func:`_vertex_hit` can find the vertex ``x (2,)`` (relative to B's centroid)
+    active or deep against B
     (``rows``: B's :func:`_near_table`): it is inside B, on or within `gap` of its boundary,
     or (``"exit"``) in the band of an edge of B that it projects onto, where a vertex past a
     sharp corner is held. The bounds are those of :func:`_vertex_hit`, widened by a rounding
@@ -546,7 +579,7 @@ def _may_act(x, valid_a, rows: Float[Array, "8 V"], config: PhysicsConfig, gap: 
     depth = -ey * dx + ex * dy  # nu . d with nu = perp(e), as _vertex_hit computes it
     t = ex * dx + ey * dy
     valid = valid_a & vmask
-    tol = _ON_EDGE * length
+    tol = _on_edge(length)
     off = t - jnp.clip(t, 0.0, length)
     dist2 = jnp.where(valid, depth**2 + off**2, jnp.inf)
     reach2 = (1.0 + 1e-6) * jnp.maximum(gap**2, (2.0 * tol) ** 2)
@@ -575,11 +608,11 @@ def _columns(*tables) -> Float[Array, "bodies C V"]:
 
 
 def _near_table(world: WorldShapes, config: PhysicsConfig) -> Float[Array, "bodies 8 V"]:
-    """What :func:`_may_act` reads of each body (:func:`_columns`): ``p`` (2), ``y_next``,
+    """What :func:`_may_act` reads of each body (:func:`_columns`): ``r`` (2), ``y_next``,
     ``e`` (2), ``length``, the zone cap (``depth``; ``inf`` for ``"convex"``) and ``vmask``;
     a narrower gather than :func:`_edge_table`'s."""
     cap = jnp.full_like(world.depth, jnp.inf) if config.narrow_phase == "convex" else world.depth
-    return _columns(world.p, world.y_next, world.e, world.length, cap, world.vmask)
+    return _columns(world.r, world.y_next, world.e, world.length, cap, world.vmask)
 
 
 def _last(valid: Bool[Array, " K"]) -> Int[Array, ""]:
@@ -593,18 +626,20 @@ def _edge_table(world: WorldShapes) -> Float[Array, "bodies 17 V"]:
     (an expression fused with its consumer may be contracted differently)."""
     reach = jnp.broadcast_to(world.reach, world.length.shape)
     return _columns(
-        world.p, world.y_next, world.e, world.nu, world.b, world.b_next, world.length,
+        world.r, world.y_next, world.e, world.nu, world.b, world.b_next, world.length,
         world.depth, world.convex, world.convex_next, world.vmask, reach,
     )  # fmt: skip
 
 
 def _from_table(rows: Float[Array, "17 V"]) -> WorldShapes:
-    """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows."""
+    """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows, in its
+    own centroid's frame (``p = r``, ``c = 0``: the pair tests read ``r``)."""
     pair = lambda k: jnp.stack([rows[k], rows[k + 1]], -1)
     return WorldShapes(
-        p=pair(0), y_next=rows[2], e=pair(3), nu=pair(5), b=pair(7), b_next=pair(9),
-        length=rows[11], depth=rows[12], convex=rows[13] > 0.5, convex_next=rows[14] > 0.5,
-        vmask=rows[15] > 0.5, reach=rows[16, 0:1],
+        p=pair(0), r=pair(0), c=jnp.zeros(2, rows.dtype), y_next=rows[2], e=pair(3),
+        nu=pair(5), b=pair(7), b_next=pair(9), length=rows[11], depth=rows[12],
+        convex=rows[13] > 0.5, convex_next=rows[14] > 0.5, vmask=rows[15] > 0.5,
+        reach=rows[16, 0:1],
     )  # fmt: skip
 
 

@@ -22,7 +22,7 @@ from helpers import random_convex_polygon, random_nonconvex_polygon, to_shapely,
 
 from jaxballast import _narrowphase
 from jaxballast._config import Params, PhysicsConfig
-from jaxballast._forces import normal_force
+from jaxballast._forces import depth, normal_force
 from jaxballast._geometry import (
     interior_angles,
     mass_properties,
@@ -863,3 +863,55 @@ def test_candidate_hits_in_blocks_equal_pair_hits_slot_by_slot(config):
         a = np.asarray(getattr(got, field))
         b = np.asarray(getattr(want, field)).reshape(-1)[:rows]
         np.testing.assert_array_equal(a, b, err_msg=field)
+
+
+# --- float32 far from the origin ------------------------------------------------------------------
+
+
+def _cast(tree, dtype):
+    to = lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a  # noqa: E731
+    return jax.tree_util.tree_map(to, tree)
+
+
+def test_float32_far_from_the_origin_finds_the_float64_contacts_of_the_same_state():
+    """Shallow contacts (A's leading vertex 1e-7 to 1e-5 m inside B) of a pile 3 m from the
+    origin, where float32 rounds world coordinates at 2.4e-7 m. The float32 narrow phase and
+    force law agree with float64 evaluated on the same state (the float32 poses and shapes,
+    exactly): the same vertices in contact, behind the same edges, the same deep, and depths
+    within 1e-8 m. The tests and the force law read offsets from B's centroid; computed from
+    world coordinates, 4 of the 7680 slots differed in contact and the depths' error was
+    4.7e-8 m at the median, 2.3e-7 m at most (now 1.1e-10 and 3.4e-9 m)."""
+    rng = np.random.default_rng(5)
+
+    def make(rng, a, b):
+        return _place(rng, a, b, 10.0 ** rng.uniform(-5, -3))  # of a zone depth of ~1e-2 m
+
+    polys = [p + np.array([3.0, 1.5]) for p in _mixed(rng, make)]
+    batch = Batch(polys)
+    shapes32, q32 = _cast(batch.shapes, jnp.float32), _cast(batch.q, jnp.float32)
+    shapes64, q64 = _cast(shapes32, jnp.float64), _cast(q32, jnp.float64)  # the same numbers
+    h32, h64 = (
+        jax.tree_util.tree_map(np.asarray, _hits(s, q, batch.idx, batch.mask, EXIT))
+        for s, q in ((shapes32, q32), (shapes64, q64))
+    )
+    lead = h64.active[:, 0].any(axis=1)
+    assert lead.sum() > 0.8 * N_PAIRS  # nearly every pair touches in float64
+    np.testing.assert_array_equal(h32.active, h64.active)
+    np.testing.assert_array_equal(h32.edge, h64.edge)
+    np.testing.assert_array_equal(h32.deep, h64.deep)  # (the few deep ones: far vertices)
+    on = h64.active & (h64.depth > 0)
+    err = np.abs(h32.depth[on] - h64.depth[on])
+    assert err.max() < 1e-8, np.sort(err)[-5:]  # m; a grain's offsets round at ~4e-9
+    # the force law's depth of each of those contacts, recomputed from the poses
+    p, d, k = np.nonzero(on)
+    a, b = np.asarray(batch.idx)[p, d], np.asarray(batch.idx)[p, 1 - d]
+    edge = h64.edge[p, d, k]
+
+    def law(s, q):
+        return jax.vmap(
+            lambda i, j, v, e: depth(q[i], q[j], s.rho[i, v], s.rho[j, e], s.e[j, e])[0]
+        )(a, b, k, edge)
+
+    law32, law64 = np.asarray(law(shapes32, q32)), np.asarray(law(shapes64, q64))
+    np.testing.assert_allclose(law64, h64.depth[on], rtol=1e-9)
+    assert np.abs(law32 - law64).max() < 1e-8
