@@ -234,13 +234,14 @@ def test_the_bed_top_over_an_interval_is_the_highest_grain_point_over_it(rng):
         assert top == pytest.approx(clipped.bounds[3], abs=1e-9), (a, b)
 
 
-def _preloaded_height(adjoint=None):
+def _preloaded_height(adjoint=None, solver=None, dt=DT):
     """The sleeper's height after 0.3 s under a preload ``p`` (N/m), a function of ``p``."""
     scene, state = sleeper_scene()
+    kw = {} if solver is None else {"solver": solver}
 
     def height(p):
         loaded = eqx.tree_at(lambda s: s.tools.force, scene, jnp.stack([0.0, -p, 0.0])[None])
-        sol = jb.solve(loaded, state, 0.3, DT, n_saves=40, series=True, adjoint=adjoint)
+        sol = jb.solve(loaded, state, 0.3, dt, n_saves=40, series=True, adjoint=adjoint, **kw)
         return sol.final.tools.q[0, 1]
 
     return scene, height
@@ -267,3 +268,19 @@ def test_the_reverse_mode_gradient_in_the_preload_equals_forward_mode():
     _, forward = _preloaded_height(diffrax.ForwardMode())
     _, dy = jax.jvp(forward, (P,), (1.0,))
     assert float(jax.grad(height)(P)) == pytest.approx(float(dy), rel=1e-8)
+
+
+@pytest.mark.slow  # CI: the preload's gradient through the explicit scheme, above
+def test_the_gradient_in_the_preload_through_park_is_the_compliance_and_matches_differences():
+    """The same derivative through the implicit solver (Park, forward mode, at twice the
+    step above, Newton converged to 1e-12 m so that its error does not enter the
+    differences): the static compliance to within 1 %, and central differences."""
+    solver = jb.Park(atol=1e-12, rtol=0.0, kappa=0.01, max_iters=40, refresh="iteration")
+    scene, height = _preloaded_height(solver=solver, dt=2 * DT)
+    _, forward = _preloaded_height(diffrax.ForwardMode(), solver=solver, dt=2 * DT)
+    y, dy = jax.jvp(forward, (P,), (1.0,))
+    assert float(y) == pytest.approx(float(height(P)), abs=1e-12)
+    compliance = rest_height(scene, P + 1.0)[0] - rest_height(scene, P)[0]
+    assert float(dy) == pytest.approx(compliance, rel=0.01), (float(dy), compliance)
+    fd = [(float(height(P + h)) - float(height(P - h))) / (2 * h) for h in (10.0, 1.0, 0.1)]
+    assert any(abs(d - float(dy)) <= 1e-4 * abs(float(dy)) for d in fd), (fd, float(dy))

@@ -86,17 +86,19 @@ def test_the_gradients_in_phase_and_direction_match_central_differences(bed):
                                 direction=(0.0, 2.0))  # fmt: skip
 
 
-def _waveform(bed):
+def _waveform(bed, duration=DURATION, **kw):
     """The objective of the base's height at 7 keyframes over the horizon (a waveform; the
-    path rests at each keyframe, from the reference pose at the start), and a start."""
+    path rests at each keyframe, from the reference pose at the start), and a start; `kw`
+    goes to :func:`jaxballast.compaction_objective` (default: the explicit scheme at DT)."""
     scene, state = bed
-    times = float(state.t) + np.linspace(0.0, DURATION, 8)  # s: 8 keyframes, the first fixed
+    times = float(state.t) + np.linspace(0.0, duration, 8)  # s: 8 keyframes, the first fixed
+    kw = {"dt": DT} | kw
 
     def obj(heights, adjoint=None):  # (7,) m
         path = jnp.zeros((scene.n_boundaries, 8, 3)).at[0, 1:, 1].set(heights)
         moved = scene.with_path(times, path)
         return jb.compaction_objective(
-            moved, state, 35.0, 0.0, duration=DURATION, dt=DT, n_saves=10, adjoint=adjoint
+            moved, state, 35.0, 0.0, duration=duration, n_saves=10, adjoint=adjoint, **kw
         )[0]  # fmt: skip
 
     h0 = 4e-4 * np.sin(np.linspace(1.0, 6.0, 7))  # m: about a period and a half up and down
@@ -145,6 +147,23 @@ def test_the_objectives_gradient_through_park_matches_central_differences(bed):
     _matches_central_differences(lambda f, a: obj(f, a, p0, th0), (f0, a0), grad[:2])
     for i in (2, 3):  # phase and direction
         _agrees_on_a_plateau(lambda u: obj(*u), u0, grad, i, np.logspace(-3, -7, 5))
+
+
+@pytest.mark.slow  # CI: the waveform's gradient through the explicit scheme, above
+def test_a_waveforms_gradient_through_park_matches_central_differences(bed):
+    """The keyframe heights of a waveform, forward mode through the implicit solver (Park at
+    twice the explicit step, Newton converged to 1e-12 m; the horizon of the Park test
+    above), against central differences for the first and the sixth keyframe. (Over this
+    short horizon the objective does not depend on keyframes 2 to 5: their gradient and
+    their differences are both exactly zero.)"""
+    park = jb.Park(atol=1e-12, rtol=0.0, kappa=0.01, max_iters=40, refresh="iteration")
+    obj, h0 = _waveform(bed, duration=0.02, dt=2 * DT, solver=park)
+    value, grad = forward_value_and_grad(lambda u: obj(u, diffrax.ForwardMode()))(h0)
+    assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(grad)))
+    assert float(value) == pytest.approx(float(obj(jnp.asarray(h0))), rel=1e-12)
+    assert abs(float(grad[0])) > 1.0 and abs(float(grad[5])) > 1e-4
+    for i in (0, 5):
+        _agrees_on_a_plateau(lambda u: obj(jnp.asarray(u)), h0, grad, i, np.logspace(-8, -11, 4))
 
 
 def _matches_central_differences(obj, point, grad):
