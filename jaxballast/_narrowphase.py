@@ -98,16 +98,15 @@ __all__ = [
 class WorldShapes(eqx.Module):
     """Vertex tables rotated into the world frame for the current poses (one per body).
 
-    Shapes: ``p`` (world vertices), ``r`` (the same relative to the body's centroid, rotated
-    but not translated: ``p = r + c``), ``e``, ``nu``, ``b``, ``b_next`` ``(bodies, V, 2)``;
-    ``c`` ``(bodies, 2)`` the centroids; ``y_next`` ``(bodies, V)`` the y of each edge's end
-    (the next valid vertex's) relative to the centroid, as ``r``; the scalar tables are
-    those of :class:`Shapes`; ``reach`` ``(bodies, 1)`` (m) how far outside the body a vertex
-    held past one of its acute corners can lie (:func:`_reach`; the same in every pose).
-    The pair tests read ``r`` and ``c`` (see the module notes); ``p`` is for world boxes.
+    Shapes: ``r`` (each vertex relative to the body's centroid, rotated but not translated),
+    ``e``, ``nu``, ``b``, ``b_next`` ``(bodies, V, 2)``; ``c`` ``(bodies, 2)`` the centroids;
+    ``y_next`` ``(bodies, V)`` the y of each edge's end (the next valid vertex's) relative to
+    the centroid, as ``r``; the scalar tables are those of :class:`Shapes`; ``reach``
+    ``(bodies, 1)`` (m) how far outside the body a vertex held past one of its acute corners
+    can lie (:func:`_reach`; the same in every pose). The pair tests read ``r`` and ``c``
+    (see the module notes); the world vertices :attr:`p` are for world boxes.
     """
 
-    p: Float[Array, "bodies V 2"]
     r: Float[Array, "bodies V 2"]
     c: Float[Array, "bodies 2"]
     y_next: Float[Array, "bodies V"]
@@ -122,6 +121,11 @@ class WorldShapes(eqx.Module):
     vmask: Bool[Array, "bodies V"]
     reach: Float[Array, "bodies 1"]
 
+    @property
+    def p(self) -> Float[Array, "bodies V 2"]:
+        """World vertices ``r + c`` (m)."""
+        return self.r + self.c[..., None, :]
+
 
 def to_world(shapes: Shapes, q: Float[Array, "bodies 3"]) -> WorldShapes:
     """Rotate and translate the vertex tables of every body to poses ``q = (x, y, phi)``."""
@@ -129,7 +133,6 @@ def to_world(shapes: Shapes, q: Float[Array, "bodies 3"]) -> WorldShapes:
     e = turn(shapes.e)
     r = turn(shapes.rho)
     return WorldShapes(
-        p=r + q[:, None, :2],
         r=r,
         c=q[:, :2],
         y_next=jnp.take_along_axis(r[..., 1], _next(shapes.vmask), axis=-1),
@@ -568,11 +571,11 @@ def candidate_hits(
 
 def _may_act(x, valid_a, rows: Float[Array, "8 V"], config: PhysicsConfig, gap: float):
     """Whether :func:`_vertex_hit` can find the vertex ``x (2,)`` (relative to B's centroid)
-    active or deep against B
-    (``rows``: B's :func:`_near_table`): it is inside B, on or within `gap` of its boundary,
-    or (``"exit"``) in the band of an edge of B that it projects onto, where a vertex past a
-    sharp corner is held. The bounds are those of :func:`_vertex_hit`, widened by a rounding
-    margin, so the set is a superset. Returns a bool scalar."""
+    active or deep against B (``rows``: B's :func:`_near_table`): it is inside B, on or
+    within `gap` of its boundary, or (``"exit"``) in the band of an edge of B that it
+    projects onto, where a vertex past a sharp corner is held. The bounds are those of
+    :func:`_vertex_hit`, widened by a rounding margin, so the set is a superset. Returns a
+    bool scalar."""
     px, py, y_next, ex, ey, length, cap, vmask = rows
     vmask = vmask > 0.5
     dx, dy = x[0] - px, x[1] - py
@@ -633,10 +636,10 @@ def _edge_table(world: WorldShapes) -> Float[Array, "bodies 17 V"]:
 
 def _from_table(rows: Float[Array, "17 V"]) -> WorldShapes:
     """The :class:`WorldShapes` of one body back from its :func:`_edge_table` rows, in its
-    own centroid's frame (``p = r``, ``c = 0``: the pair tests read ``r``)."""
+    own centroid's frame (``c = 0``: the pair tests read ``r``)."""
     pair = lambda k: jnp.stack([rows[k], rows[k + 1]], -1)
     return WorldShapes(
-        p=pair(0), r=pair(0), c=jnp.zeros(2, rows.dtype), y_next=rows[2], e=pair(3),
+        r=pair(0), c=jnp.zeros(2, rows.dtype), y_next=rows[2], e=pair(3),
         nu=pair(5), b=pair(7), b_next=pair(9), length=rows[11], depth=rows[12],
         convex=rows[13] > 0.5, convex_next=rows[14] > 0.5, vmask=rows[15] > 0.5,
         reach=rows[16, 0:1],
