@@ -41,11 +41,23 @@ class Motion(eqx.Module):
     or lower a plate. Before ``t_0`` the offset is ``p_0``, after ``t_{K-1}`` it is
     ``p_{K-1}``.
 
+    **Harmonics.** A periodic waveform of any shape as a Fourier series on the fundamental
+    ``nu_b``: sine and cosine coefficients ``S_{b,k}``, ``C_{b,k}`` ``(B, H, 3)`` of the
+    harmonics ``k = 1 .. H`` add
+
+    .. math::  s(t) \sum_{k=1}^{H} S_{b,k} \sin(k \omega_b \tau) + C_{b,k} \cos(k \omega_b \tau)
+
+    (``omega_b = 2 pi nu_b``, ``tau = t - t_0``) to the pose, under the same envelope; the
+    velocity is again the exact derivative. The phase `phase` applies to the sinusoid
+    `amplitude` only (the coefficients carry their own).
+
     **Fields:** `pose0` ``(B, 3)`` reference poses (m, m, rad); `amplitude` ``(B, 3)`` (m, m,
     rad); `frequency` ``(B,)`` (Hz); `phase` ``(B, 3)`` (rad, per axis); `t_start`, `t_end`
     ``()`` (s); `ramp` ``()`` (s); `path_times` ``(K,)`` (s) and `path` ``(B, K, 3)`` (m, m,
-    rad), or both None (no path; nothing of it is traced). With zero amplitude (the default)
-    and no path the boundaries are fixed.
+    rad), or both None (no path; nothing of it is traced); `harmonic_sin` and
+    `harmonic_cos` ``(B, H, 3)`` (m, m, rad), or both None (no harmonics; nothing of them is
+    traced). With zero amplitude (the default), no path and no harmonics the boundaries are
+    fixed.
 
     **Arguments:** `pose0` ``(B, 3)``; `amplitude` ``(B, 3)`` or ``(3,)`` (the same for every
     body; default zeros); `frequency` ``(B,)`` or a scalar (default 0); `phase` ``(B, 3)``,
@@ -53,7 +65,9 @@ class Motion(eqx.Module):
     always per body) or a scalar (default 0);
     `t_start` a scalar (default 0); `t_end` a scalar > `t_start` (default ``inf``: never
     off); `ramp` a scalar >= 0 with ``2 ramp <= t_end - t_start`` (default 0); `path_times`
-    ``(K,)`` increasing, ``K >= 2``, with `path` ``(B, K, 3)`` (default none). Concrete
+    ``(K,)`` increasing, ``K >= 2``, with `path` ``(B, K, 3)`` (default none);
+    `harmonic_sin` and `harmonic_cos` ``(B, H, 3)``, ``H >= 1`` (default none; one given
+    alone means zeros for the other). Concrete
     values must be finite (`t_end` may be ``inf``), and frequencies >= 0; a wrong shape or
     value raises a ``ValueError`` naming the field. Traced values pass unchecked.
     """
@@ -67,10 +81,12 @@ class Motion(eqx.Module):
     ramp: Float[Array, ""]
     path_times: Float[Array, " K"] | None = None
     path: Float[Array, "B K 3"] | None = None
+    harmonic_sin: Float[Array, "B H 3"] | None = None
+    harmonic_cos: Float[Array, "B H 3"] | None = None
 
     def __init__(
         self, pose0, amplitude=None, frequency=None, phase=None, t_start=0.0, t_end=math.inf,
-        ramp=0.0, path_times=None, path=None,
+        ramp=0.0, path_times=None, path=None, harmonic_sin=None, harmonic_cos=None,
     ):  # fmt: skip
         pose0 = _as_float_array("Motion.pose0", pose0)
         if pose0.ndim != 2 or pose0.shape[1] != 3:
@@ -86,19 +102,42 @@ class Motion(eqx.Module):
         self.ramp = _scalar("ramp", ramp, "finite and >= 0 (s)", low=0.0)
         _check_window(self.t_start, self.t_end, self.ramp)
         self.path_times, self.path = _path(path_times, path, nb)
+        self.harmonic_sin, self.harmonic_cos = _harmonics(harmonic_sin, harmonic_cos, nb)
 
     def moves(self) -> bool | None:
-        """Whether the boundaries move: True when any amplitude or path offset is non-zero,
-        False when all are zero, None when one is traced (unknown until run time)."""
-        amp = concrete_array("Motion.amplitude", self.amplitude)
-        if amp is None:
-            return None
-        if self.path is not None:
-            offsets = concrete_array("Motion.path", self.path)
-            if offsets is None:
+        """Whether the boundaries move: True when any amplitude, path offset or harmonic
+        coefficient is non-zero, False when all are zero, None when one is traced (unknown
+        until run time)."""
+        parts = [
+            ("amplitude", self.amplitude),
+            ("path", self.path),
+            ("harmonic_sin", self.harmonic_sin),
+            ("harmonic_cos", self.harmonic_cos),
+        ]
+        values = []
+        for name, a in parts:
+            if a is None:
+                continue
+            c = concrete_array(f"Motion.{name}", a)
+            if c is None:
                 return None
-            amp = np.concatenate([amp.reshape(-1), offsets.reshape(-1)])
-        return bool(np.any(amp != 0.0))
+            values.append(c.reshape(-1))
+        return bool(np.any(np.concatenate(values) != 0.0))
+
+    def harmonic_offset(self, t, w, s, ds) -> tuple[Float[Array, "B 3"], Float[Array, "B 3"]]:
+        """The harmonics' offset and rate ``(B, 3)`` at ``t`` (s), for angular frequencies
+        `w` ``(B, 1)`` (rad/s) and the envelope `s`, `ds`; zeros without harmonics."""
+        if self.harmonic_sin is None:
+            z = jnp.zeros_like(self.pose0)
+            return z, z
+        k = jnp.arange(1, self.harmonic_sin.shape[1] + 1, dtype=self.pose0.dtype)
+        kw = k[None, :, None] * w[:, :, None]  # (B, H, 1) rad/s
+        arg = kw * (t - self.t_start)
+        sin, cos = jnp.sin(arg), jnp.cos(arg)
+        a, b = self.harmonic_sin, self.harmonic_cos
+        wave = jnp.sum(a * sin + b * cos, axis=1)
+        slope = jnp.sum(kw * (a * cos - b * sin), axis=1)
+        return s * wave, s * slope + ds * wave
 
     def path_offset(self, t) -> tuple[Float[Array, "B 3"], Float[Array, "B 3"]]:
         """The path's offset from the reference poses and its rate ``(B, 3)`` at ``t`` (s);
@@ -132,6 +171,9 @@ class Motion(eqx.Module):
         v = self.amplitude * (s * w * cos + ds * sin)
         if self.path is not None:
             offset, rate = self.path_offset(t)
+            q, v = q + offset, v + rate
+        if self.harmonic_sin is not None:
+            offset, rate = self.harmonic_offset(t, w, s, ds)
             q, v = q + offset, v + rate
         return q, v
 
@@ -179,6 +221,33 @@ def _path(times, path, nb: int):
     if t is not None and not np.all(np.diff(t) > 0):
         raise ValueError(f"Motion.path_times must be strictly increasing (s); got {t.tolist()}")
     return times, path
+
+
+def _harmonics(sine, cosine, nb: int):
+    """Checked `harmonic_sin` and `harmonic_cos` ``(B, H, 3)`` (both None: no harmonics; one
+    None: zeros like the other)."""
+    if sine is None and cosine is None:
+        return None, None
+    given = {}
+    for name, value in (("harmonic_sin", sine), ("harmonic_cos", cosine)):
+        if value is None:
+            continue
+        arr = _as_float_array(f"Motion.{name}", value)
+        if arr.ndim != 3 or arr.shape[0] != nb or arr.shape[1] < 1 or arr.shape[2] != 3:
+            raise ValueError(
+                f"Motion.{name} must have shape ({nb}, H, 3) (bodies, harmonics H >= 1, axes); "
+                f"got {arr.shape}"
+            )
+        _check_values(f"Motion.{name}", arr, "finite (m, m, rad)")
+        given[name] = arr
+    sine = given["harmonic_sin"] if sine is not None else jnp.zeros_like(given["harmonic_cos"])
+    cosine = given["harmonic_cos"] if cosine is not None else jnp.zeros_like(sine)
+    if sine.shape != cosine.shape:
+        raise ValueError(
+            "Motion.harmonic_sin and Motion.harmonic_cos must have the same shape (bodies, "
+            f"harmonics, axes); got {sine.shape} and {cosine.shape}"
+        )
+    return sine, cosine
 
 
 def _rise(tau, ramp):

@@ -458,6 +458,9 @@ def _check_shapes(path, scene: Scene, state):
     for name, shape in (motion | {"t_start": (), "t_end": (), "ramp": ()}).items():
         if hasattr(scene.motion, name):
             expect(f"scene.motion.{name}", getattr(scene.motion, name), shape)
+    for name in ("path", "harmonic_sin", "harmonic_cos"):
+        if getattr(scene.motion, name, None) is not None:
+            expect(f"scene.motion.{name}", getattr(scene.motion, name), (b, None, 3))
     for f in dataclasses.fields(scene.params):
         a = getattr(scene.params, f.name)
         if isinstance(a, (jax.Array, np.ndarray)):

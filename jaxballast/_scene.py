@@ -131,6 +131,8 @@ class Scene(eqx.Module):
             m.ramp if ramp is None else ramp,
             m.path_times,
             m.path,
+            m.harmonic_sin,
+            m.harmonic_cos,
         )
         return self._moved(motion)
 
@@ -143,7 +145,21 @@ class Scene(eqx.Module):
         m = self.motion
         motion = Motion(
             m.pose0, m.amplitude, m.frequency, m.phase, m.t_start, m.t_end, m.ramp, times,
-            offsets,
+            offsets, m.harmonic_sin, m.harmonic_cos,
+        )  # fmt: skip
+        return self._moved(motion)
+
+    def with_harmonics(self, sine, cosine=None) -> Scene:
+        """The same scene with a Fourier waveform of the boundary bodies on the frequencies
+        of their vibration (:meth:`with_motion`; see :class:`Motion`): sine and cosine
+        coefficients ``(B, H, 3)`` (m, m, rad) of the harmonics ``k = 1 .. H``, under the
+        vibration's envelope (start, end, ramps). A missing `cosine` is zeros;
+        ``sine=None, cosine=None`` removes the harmonics. Values may be traced: a waveform's
+        coefficients are many parameters for one reverse-mode gradient."""
+        m = self.motion
+        motion = Motion(
+            m.pose0, m.amplitude, m.frequency, m.phase, m.t_start, m.t_end, m.ramp,
+            m.path_times, m.path, sine, cosine,
         )  # fmt: skip
         return self._moved(motion)
 

@@ -44,6 +44,71 @@ def test_motion_velocity_is_the_time_derivative_of_the_pose():
     np.testing.assert_array_equal(v, 0.0)
 
 
+def _harmonic():
+    """Two bodies with three harmonics each on their own fundamentals, on from 0.01 s to
+    0.09 s with 0.02 s ramps, a phase and an amplitude on the fundamental too."""
+    rng = np.random.default_rng(7)
+    sine, cosine = 1e-3 * rng.normal(size=(2, 2, 3, 3))
+    return jb.Motion(
+        jnp.array([[0.1, 0.0, 0.0], [0.3, 0.2, 0.5]]),
+        amplitude=jnp.array([[0.002, 0.0, 0.0], [0.0, 0.001, 0.0]]),
+        frequency=jnp.array([40.0, 25.0]), phase=0.3, t_start=0.01, t_end=0.09, ramp=0.02,
+        harmonic_sin=sine, harmonic_cos=cosine,
+    )  # fmt: skip
+
+
+def test_harmonics_add_their_fourier_series_under_the_envelope_and_v_is_the_derivative():
+    """Against the series written out in numpy, at times in the ramps, on the plateau and
+    outside the window; the velocity against forward-mode AD of the pose."""
+    m = _harmonic()
+    plain = jb.Motion(m.pose0, m.amplitude, m.frequency, m.phase, m.t_start, m.t_end, m.ramp)
+    sine, cosine = np.asarray(m.harmonic_sin), np.asarray(m.harmonic_cos)
+    for t in (0.0, 0.015, 0.031, 0.05, 0.083, 0.2):
+        s = float(m.envelope(jnp.asarray(t))[0])
+        k = np.arange(1, 4)[None, :, None]
+        arg = k * 2 * np.pi * np.asarray(m.frequency)[:, None, None] * (t - 0.01)
+        wave = np.sum(sine * np.sin(arg) + cosine * np.cos(arg), axis=1)
+        q, v = m(jnp.asarray(t))
+        np.testing.assert_allclose(q, plain(jnp.asarray(t))[0] + s * wave, rtol=0, atol=1e-15)
+        dq = jax.jacfwd(lambda u: m(u)[0])(jnp.asarray(t))
+        np.testing.assert_allclose(v, dq, rtol=1e-12, atol=1e-14)
+    assert m.moves() is True
+    zero = jb.Motion(m.pose0, harmonic_sin=np.zeros((2, 3, 3)))
+    assert zero.moves() is False and np.all(np.asarray(zero.harmonic_cos) == 0.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(harmonic_sin=np.zeros((2, 3))), r"Motion.harmonic_sin must have shape \(2, H, 3\)"),
+        (dict(harmonic_cos=np.zeros((3, 1, 3))), r"Motion.harmonic_cos must have shape"),
+        (dict(harmonic_sin=np.zeros((2, 0, 3))), r"harmonics H >= 1"),
+        (dict(harmonic_sin=np.full((2, 1, 3), np.nan)), r"Motion.harmonic_sin must be finite"),
+        (dict(harmonic_sin=np.zeros((2, 1, 3)), harmonic_cos=np.zeros((2, 2, 3))), "same shape"),
+    ],
+)
+def test_bad_harmonics_are_refused_naming_the_field(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        jb.Motion(jnp.zeros((2, 3)), **kwargs)
+
+
+def test_with_harmonics_turns_the_boundaries_on_and_keeps_the_rest_of_the_motion():
+    scene, _ = jb.make_scene([np.array([[0.1, 0.05], [0.15, 0.05], [0.12, 0.09]])],
+                             jb.box_polygons(0.3, 0.2, 0.02))  # fmt: skip
+    assert scene.config.moving_boundaries is False
+    sine = np.zeros((3, 2, 3))
+    sine[0, 1, 1] = 1e-3
+    moved = scene.with_motion(frequency=30.0, ramp=0.0).with_harmonics(sine)
+    assert moved.config.moving_boundaries is True
+    np.testing.assert_array_equal(moved.motion.harmonic_sin, sine)
+    np.testing.assert_array_equal(moved.motion.harmonic_cos, 0.0)
+    kept = moved.with_motion(amplitude=[0.0, 0.001, 0.0])  # the harmonics stay
+    np.testing.assert_array_equal(kept.motion.harmonic_sin, sine)
+    assert kept.with_harmonics(None).motion.harmonic_sin is None
+    q, _ = moved.motion(jnp.asarray(1.0 / 240.0))  # a quarter period of the 2nd harmonic
+    np.testing.assert_allclose(q[0] - moved.motion.pose0[0], [0.0, 1e-3, 0.0], atol=1e-15)
+
+
 def _ramped():
     """Two bodies: body 0 on an ellipse (x and y a quarter period apart), body 1 rocking
     (y and phi); on from 0.01 s to 0.09 s with 0.02 s ramps."""

@@ -201,8 +201,12 @@ def test_a_scene_and_state_with_tools_save_and_load_bit_equal(tmp_path):
     st = dataclasses.replace(
         state, tools=jb.ToolState(jnp.array([[0.125, 0.07, 0.0]]), jnp.array([[0.0, -0.1, 0.0]]))
     )
+    waves = np.arange(scene.n_boundaries * 2 * 3, dtype=float).reshape(-1, 2, 3) * 1e-4
+    scene = scene.with_harmonics(waves, -waves)  # a Fourier waveform travels too
     jb.save(tmp_path / "s.npz", scene, st)
     scene2, st2 = jb.load(tmp_path / "s.npz")
+    np.testing.assert_array_equal(scene2.motion.harmonic_sin, waves)
+    np.testing.assert_array_equal(scene2.motion.harmonic_cos, -waves)
     assert scene2.tools.bodies == (3,) and scene2.tools.free == scene.tools.free
     np.testing.assert_array_equal(scene2.tools.inertia, scene.tools.inertia)
     np.testing.assert_array_equal(st2.tools.q, st.tools.q)

@@ -115,6 +115,44 @@ def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_diff
         _agrees_on_a_plateau(lambda u: obj(jnp.asarray(u)), h0, grad, i, np.logspace(-8, -11, 4))
 
 
+def _fourier(bed, **kw):
+    """The objective of a Fourier waveform of the base's height on 35 Hz: the sine and
+    cosine coefficients of harmonics 1-3 (6 parameters, m), under 10 ms ramps; and a start."""
+    scene, state = bed
+
+    def obj(coeffs, adjoint=None):  # (6,) m: sines of k = 1..3, then cosines
+        waves = jnp.zeros((2, scene.n_boundaries, 3, 3)).at[:, 0, :, 1].set(coeffs.reshape(2, 3))
+        moved = scene.with_harmonics(waves[0], waves[1])
+        return jb.compaction_objective(
+            moved, state, 35.0, 0.0, duration=DURATION, dt=DT, n_saves=10, ramp=0.01,
+            adjoint=adjoint, **kw,
+        )[0]  # fmt: skip
+
+    c0 = np.array([3e-4, 1e-4, -5e-5, -1e-4, 5e-5, 2e-5])
+    return obj, c0
+
+
+def test_a_fourier_waveform_has_reverse_mode_gradients_that_match_differences(bed):
+    """Many parameters, reverse mode: one checkpointed-adjoint gradient for the 6 Fourier
+    coefficients of the base's waveform, against central differences for a sine and a
+    cosine coefficient."""
+    obj, c0 = _fourier(bed)
+    value, grad = jax.value_and_grad(obj)(jnp.asarray(c0))
+    assert np.isfinite(float(value)) and grad.shape == (6,) and np.all(np.isfinite(grad))
+    assert np.all(np.asarray(grad) != 0.0)  # every harmonic moves the bed
+    for i in (0, 4):
+        _agrees_on_a_plateau(lambda u: obj(jnp.asarray(u)), c0, grad, i, np.logspace(-8, -11, 4))
+
+
+@pytest.mark.slow  # CI: the Fourier coefficients' reverse mode against differences, above
+def test_a_fourier_waveforms_forward_mode_gradient_equals_its_reverse_mode_gradient(bed):
+    obj, c0 = _fourier(bed)
+    value, grad = jax.value_and_grad(obj)(jnp.asarray(c0))
+    v_fwd, g_fwd = forward_value_and_grad(lambda u: obj(u, diffrax.ForwardMode()))(c0)
+    assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(grad), rtol=1e-8)
+
+
 @pytest.mark.slow  # CI: forward mode against reverse mode for (f, A), and the differences above
 def test_a_waveforms_forward_mode_gradient_equals_its_reverse_mode_gradient(bed):
     """Seven jvps (vmapped, ``diffrax.ForwardMode``) give the reverse-mode gradient of the

@@ -147,13 +147,17 @@ def add_boundary(
     new, centroid = pack_shapes([polygon], None, zone_fraction, cap, kinematic=[True])
     m = scene.motion
     pose = np.array([[centroid[0, 0], centroid[0, 1], 0.0]])
-    path = None if m.path is None else jnp.concatenate([m.path, jnp.zeros((1,) + m.path.shape[1:])])
+
+    def grow(a):  # one more body, at rest
+        return None if a is None else jnp.concatenate([a, jnp.zeros((1,) + a.shape[1:])])
+
     motion = Motion(
         jnp.concatenate([m.pose0, jnp.asarray(pose)]),
         jnp.concatenate([m.amplitude, jnp.zeros((1, 3))]),
         jnp.concatenate([m.frequency, jnp.zeros(1)]),
         jnp.concatenate([m.phase, jnp.zeros((1, 3))]),
-        m.t_start, m.t_end, m.ramp, m.path_times, path,
+        m.t_start, m.t_end, m.ramp, m.path_times, grow(m.path), grow(m.harmonic_sin),
+        grow(m.harmonic_cos),
     )  # fmt: skip
     nb = scene.n_boundaries
     bigger = dataclasses.replace(scene, shapes=concat_shapes(scene.shapes, new), motion=motion)
