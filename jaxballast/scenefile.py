@@ -91,6 +91,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from . import _io
 from ._config import Params
 from ._ensemble import stack_members
 from ._grading import Grading
@@ -99,6 +100,7 @@ from ._tune import TUNE_MODES, TuneBounds, Tuned, compaction_objective, ensemble
 from ._tune import tune as _tune_vibration
 from .scenes import (
     FillSpec,
+    Lift,
     PrismSpec,
     Sleeper,
     Tamping,
@@ -528,11 +530,13 @@ def run(
         ckpt["resume"] = load_checkpoint(partial) if resume and partial.exists() else None
         if isinstance(stage, FillStage):
             extra = {}
-            if lifted:  # placed and settled lift by lift (checkpointed once the stage is done)
+            if lifted:  # placed and settled lift by lift, each lift checkpointed as it ends
                 lifts = fill_in_lifts(
                     bed, None, scene_file.params, t_max=stage.t_max,
                     settle_speed=stage.settle_speed, accuracy=stage.accuracy,
                     n_saves=scene_file.n_saves, progress=progress,
+                    done=_done_lifts(folder, k) if resume else (),
+                    on_lift=None if folder is None else _lift_writer(folder, k, partial), **ckpt,
                 )  # fmt: skip
                 out, start, extra = lifts[-1].run, lifts[-1].initial, dict(lifts=len(lifts))
             else:
@@ -589,7 +593,31 @@ def run(
         if done is not None:
             save_tree(done, results[-1], overwrite=True)
             partial.unlink(missing_ok=True)
+            for f in _lift_files(folder, k):  # the stage's file holds what they led to
+                f.unlink()
     return results
+
+
+def _lift_files(folder: Path, k: int) -> list[Path]:
+    """Stage `k`'s finished lifts' checkpoints, in order."""
+    return sorted(folder.glob(f"stage-{k}.lift-*.npz"))
+
+
+def _done_lifts(folder: Path | None, k: int) -> list:
+    if folder is None:
+        return []
+    return [_io.load_tree(f, Lift) for f in _lift_files(folder, k)]
+
+
+def _lift_writer(folder: Path, k: int, partial: Path):
+    """Write each finished lift of stage `k`; its chunk checkpoint goes first (a kill between
+    the two only repeats the lift)."""
+
+    def write(j: int, lift) -> None:
+        partial.unlink(missing_ok=True)
+        _io.save_tree(folder / f"stage-{k}.lift-{j:04d}.npz", lift, overwrite=True)
+
+    return write
 
 
 def _identity(scene_file: SceneFile, identity: dict | None) -> dict:

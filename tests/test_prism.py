@@ -149,3 +149,63 @@ def test_a_prism_built_in_lifts_settles_lift_by_lift():
     assert np.all(q[:, 1] > 0.0) and np.max(q[:, 1]) < 2 * SMALL.height
     with pytest.raises(ValueError, match="lift must be a thickness > 0"):
         fill_in_lifts(SMALL, 0.0)
+
+
+@pytest.mark.slow  # two lift programs, ~30 s; CI: a compaction's kill and resume (test_scenefile)
+def test_a_lifted_fill_interrupted_in_its_second_lift_resumes_from_the_first(tmp_path, monkeypatch):
+    """A scene file filled in two lifts, stopped by Ctrl-C in the second lift after a chunk
+    checkpoint: the first lift's checkpoint is kept, the resumed run does not run the first
+    lift again, continues the second from its chunk, and ends exactly where the uninterrupted
+    run ends; once the stage is done only its own checkpoint is left."""
+    from jaxballast import _io, _simulate
+    from jaxballast.scenes import _prism
+
+    monkeypatch.setattr(_simulate, "_chunk", lambda scene, chunk_steps: 1000)
+    doc = {
+        "prism": dict(
+            crest_width=SMALL.crest_width,
+            height=SMALL.height,
+            slope=SMALL.slope,
+            seed=SMALL.seed,
+            lift=0.06,
+        ),  # fmt: skip
+        "stage": [dict(kind="fill", t_max=0.15, accuracy="stable")],
+        "output": dict(n_saves=3),
+    }
+    sf = scenefile.parse(doc)
+    (full,) = scenefile.run(sf)
+    assert full.metrics["lifts"] == 2
+    folder, real = tmp_path / "ckpt", _io.checkpoint_writer
+
+    def interrupting(path, every=None):
+        write = real(path, every)
+
+        def call(ckpt):
+            write(ckpt)
+            if any(folder.glob("stage-1.lift-*.npz")):  # in the second lift
+                raise KeyboardInterrupt
+
+        return call
+
+    monkeypatch.setattr(_io, "checkpoint_writer", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        scenefile.run(sf, checkpoints=folder)
+    monkeypatch.setattr(_io, "checkpoint_writer", real)
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "scene.json", "stage-1.lift-0001.npz", "stage-1.partial.npz",
+    ]  # fmt: skip
+    assert _io.load_checkpoint(folder / "stage-1.partial.npz").done == 1000
+    fills = []
+    real_fill = _prism.fill
+    monkeypatch.setattr(
+        _prism, "fill", lambda *a, **k: fills.append(k["resume"]) or real_fill(*a, **k)
+    )
+    (resumed,) = scenefile.run(sf, checkpoints=folder, resume=True)
+    assert len(fills) == 1 and fills[0] is not None  # the second lift only, from its chunk
+    assert resumed.metrics == full.metrics
+    a, b = resumed, full
+    pairs = [(a.run.final.q, b.run.final.q), (a.run.final.v, b.run.final.v),
+             (a.initial.q, b.initial.q), (a.run.solution.q, b.run.solution.q)]  # fmt: skip
+    for x, y in pairs:
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert sorted(p.name for p in folder.iterdir()) == ["scene.json", "stage-1.done.npz"]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -203,6 +204,10 @@ def fill_in_lifts(
     accuracy: float | str = DEFAULT_ACCURACY,
     n_saves: int = 0,
     progress: bool = False,
+    done: Sequence[Lift] = (),
+    on_lift: Callable[[int, Lift], None] | None = None,
+    on_chunk=None,
+    resume=None,
 ) -> list[Lift]:
     """Build the prism in lifts, as track builders place ballast: the grains of the slice
     ``[k lift, (k + 1) lift]`` of the prism (their share of its area) are placed in rows in
@@ -212,8 +217,16 @@ def fill_in_lifts(
     once; the friction history of the grains below starts afresh, their velocities at zero,
     as after a pause). ``lift`` is the thickness (m, > 0; default ``spec.lift``).
 
-    Returns the :class:`Lift` s in order (each lift's start state and run); the last run's
-    scene and final state are the finished prism's."""
+    **Long runs.** `done` are the lifts of an earlier call that finished (e.g. read back from
+    checkpoints, in order): they are not run again, and the next lift starts from the last
+    of them, so the lifts after them are the ones an uninterrupted call builds, bit for
+    bit. ``on_lift(j, lift)`` is called as each lift ``j`` (from 1, counting the lifts that
+    hold grains) finishes; `on_chunk` (every lift's chunks) and `resume` (a checkpoint of
+    the first lift that runs, :class:`jaxballast.Checkpoint`) are
+    :func:`jaxballast.simulate`'s.
+
+    Returns the :class:`Lift` s in order (each lift's start state and run; `done` first);
+    the last run's scene and final state are the finished prism's."""
     lift = spec.lift if lift is None else lift
     if not (_real(lift) and lift > 0):
         raise ValueError(f"fill_in_lifts: lift must be a thickness > 0 (m); got {lift!r}")
@@ -224,10 +237,15 @@ def fill_in_lifts(
     counts = np.diff(np.round(np.cumsum(areas) / areas.sum() * len(polys)).astype(int),
                      prepend=0)  # fmt: skip
     runs, settled, start, t = [], [], 0, 0.0
+    done = list(done)
     for k, count in enumerate(counts):
         new = polys[start : start + count]
         start += count
         if not new:
+            continue
+        if len(runs) < len(done):  # finished before: go on from where it ended
+            runs.append(done[len(runs)])
+            t, settled = _settled(runs[-1].run)
             continue
         floor = max([float(p[:, 1].max()) for p in settled], default=0.0)
         y0 = max(k * lift, floor)
@@ -241,13 +259,25 @@ def fill_in_lifts(
         start_state = initial_state(scene, q0, t=t)
         run = fill(scene, start_state, t_max=t_max, settle_speed=settle_speed,
                    accuracy=accuracy, n_saves=n_saves, series=n_saves > 0,
-                   progress=progress)  # fmt: skip
+                   progress=progress, on_chunk=on_chunk, resume=resume)  # fmt: skip
+        resume = None  # only the first lift that runs continues a checkpoint
         runs.append(Lift(start_state, run))
-        t = float(run.final.t)  # the next lift goes on from here in time
-        verts = np.asarray(world_vertices(run.scene.shapes, _poses(run)))
-        vmask = np.asarray(run.scene.shapes.vmask)
-        settled = [verts[i][vmask[i]] for i in range(run.scene.n_grains)]
+        if on_lift is not None:
+            on_lift(len(runs), runs[-1])
+        t, settled = _settled(run)
+    if len(runs) < len(done):
+        raise ValueError(
+            f"fill_in_lifts: {len(done)} finished lifts given, but this prism has {len(runs)}"
+        )
     return runs
+
+
+def _settled(run) -> tuple[float, list[np.ndarray]]:
+    """The time a lift's run ended (the next lift goes on from there) and its grains' world
+    vertices."""
+    verts = np.asarray(world_vertices(run.scene.shapes, _poses(run)))
+    vmask = np.asarray(run.scene.shapes.vmask)
+    return float(run.final.t), [verts[i][vmask[i]] for i in range(run.scene.n_grains)]
 
 
 def _poses(run):
