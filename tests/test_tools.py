@@ -266,6 +266,30 @@ def test_the_gradient_in_the_preload_is_the_static_compliance_and_matches_differ
     assert any(abs(d - float(dy)) <= 1e-4 * abs(float(dy)) for d in fd), (fd, float(dy))
 
 
+def test_the_gradient_in_the_cyclic_load_at_its_peak_is_the_compliance_and_matches_differences():
+    """The sleeper's height at the second peak of a slow (5 Hz) cyclic load ``F_c`` (N/m)
+    over its preload, differentiated in ``F_c`` by forward mode: quasi-static, so equal to
+    the static compliance ``-1/c`` to within 2 %, and to central differences in float64."""
+    scene, state = sleeper_scene(
+        jb.Tools([3], free="y", mass=M, force=[0, -P, 0], frequency=5.0, t_start=0.0)
+    )
+
+    def height(f_c, adjoint=None):  # at t = 0.3 s, where (1 - cos 2 pi 5 t) / 2 = 1
+        loaded = eqx.tree_at(lambda s: s.tools.cyclic, scene, jnp.stack([0.0, -f_c, 0.0])[None])
+        sol = jb.solve(loaded, state, 0.3, DT, n_saves=40, series=True, adjoint=adjoint)
+        return sol.final.tools.q[0, 1]
+
+    f0 = 3000.0
+    y, dy = jax.jvp(lambda f: height(f, diffrax.ForwardMode()), (f0,), (1.0,))
+    assert float(y) == pytest.approx(float(height(f0)), abs=1e-15)
+    compliance = rest_height(scene, P + 1.0)[0] - rest_height(scene, P)[0]
+    print("cyclic: dy/dF_c", float(dy), "compliance", compliance)
+    assert float(dy) == pytest.approx(compliance, rel=0.02), (float(dy), compliance)
+    fd = [(float(height(f0 + h)) - float(height(f0 - h))) / (2 * h) for h in (10.0, 1.0)]
+    print("cyclic: differences", fd)
+    assert any(abs(d - float(dy)) <= 1e-4 * abs(float(dy)) for d in fd), (fd, float(dy))
+
+
 @pytest.mark.slow  # CI: forward mode and differences above; reverse mode: test_tune (no tools)
 def test_the_reverse_mode_gradient_in_the_preload_equals_forward_mode():
     _, height = _preloaded_height()
