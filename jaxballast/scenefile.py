@@ -42,6 +42,8 @@ bad value is an error naming its key and the allowed range.
     phase = [0.0, 0.0]         # rad (x, y)
     duration = 0.5             # s (or cycles = 17.5: the duration in periods)
     ramp = 0.05                # s
+    # harmonics = [[0.0, 1e-4, 0.0, 0.0]]  # a Fourier waveform: (S_x, S_y, C_x, C_y), m, per
+                                           # harmonic k = 1, 2, ... of the frequency
     rest = 1.0                 # s
     accuracy = 0.1
 

@@ -66,9 +66,40 @@ def test_peak_acceleration_ratio():
     assert VERTICAL.peak_acceleration == pytest.approx(0.5e-3 * (2 * math.pi * 35.0) ** 2 / 9.81)
 
 
+def test_a_vibrations_harmonics_shape_the_boundarys_waveform_and_its_peak_acceleration():
+    """Harmonics (S_x, S_y, C_x, C_y) on the vibrating bodies only, the peak acceleration
+    the largest |x''| / g over a period (against a finer sampling of the closed form), and a
+    later vibration without harmonics removes them."""
+    from jaxballast.scenes import vibrated_scene
+
+    scene, _, _ = fill_scene(FillSpec(n_grains=3, seed=1))
+    wave = ((0.0, 2e-4, 1e-4, 0.0), (0.0, 0.0, 0.0, -1e-4))
+    v = Vibration(amplitude=(0.0, 5e-4), frequency=30.0, duration=0.2, ramp=0.0, harmonics=wave)
+    shaken = vibrated_scene(scene, v, 0.1)
+    sine, cosine = np.asarray(shaken.motion.harmonic_sin), np.asarray(shaken.motion.harmonic_cos)
+    assert sine.shape == cosine.shape == (3, 2, 3)
+    np.testing.assert_array_equal(sine[0, :, :2], [[0.0, 2e-4], [0.0, 0.0]])
+    np.testing.assert_array_equal(cosine[0, :, :2], [[1e-4, 0.0], [0.0, -1e-4]])
+    assert not np.any(sine[1:]) and not np.any(cosine[1:]) and not np.any(sine[..., 2])
+    t = np.linspace(0.0, 1 / 30.0, 200001)
+    w = 2 * np.pi * 30.0
+    ay = -(w**2) * (5e-4 * np.sin(w * t) + 2e-4 * np.sin(w * t)) + 4 * w**2 * 1e-4 * np.cos(
+        2 * w * t
+    )
+    ax = -(w**2) * 1e-4 * np.cos(w * t)
+    expect = max(np.abs(ay).max(), np.abs(ax).max()) / 9.81
+    assert v.peak_acceleration == pytest.approx(expect, rel=1e-5)
+    assert v.peak_acceleration > Vibration(amplitude=(0.0, 5e-4), frequency=30.0).peak_acceleration
+    plain = vibrated_scene(shaken, VERTICAL, 0.5)
+    assert plain.motion.harmonic_sin is None
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
+        (dict(harmonics=((1e-4, 0.0),)), r"Vibration\.harmonics must be a list of \(S_x"),
+        (dict(harmonics=((0.0, 0.0, 0.0, math.inf),)), r"Vibration\.harmonics"),
+        (dict(harmonics=1e-4), r"Vibration\.harmonics"),
         (dict(amplitude=(0.0, 0.0)), r"Vibration\.amplitude must be >= 0 \(m\) and not both 0"),
         (dict(amplitude=(-1e-3, 1e-3)), r"Vibration\.amplitude"),
         (dict(amplitude=(1e-3,)), r"Vibration\.amplitude must be two finite numbers"),

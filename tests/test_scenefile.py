@@ -286,6 +286,10 @@ def _toml(doc) -> str:
         ),
         (lambda d: d["stage"][1].update(shake=1), r"stage\]\] 2 \(compact\): unknown key 'shake'"),
         (lambda d: d["stage"][1].update(ramp=0.06), r"Vibration\.ramp must be in"),
+        (
+            lambda d: d["stage"][1].update(harmonics=[[1e-4, 0.0, 0.0]]),
+            r"stage\]\] 2 \(compact\): Vibration\.harmonics must be a list of \(S_x, S_y",
+        ),
         (lambda d: d["stage"][0].update(t_max=0), r"\[\[stage\]\] 1: t_max must be a number > 0"),
         (lambda d: d["stage"][0].update(accuracy=2.0), r"accuracy must be a number in \(0, 1\)"),
         (lambda d: d["stage"].reverse(), r"the first stage, and only the first, must be a fill"),
@@ -320,6 +324,13 @@ def test_bad_scene_files_name_the_key(edit, match):
     edit(doc)
     with pytest.raises(SceneFileError, match=match):
         scenefile.parse(doc)
+
+
+def test_a_compaction_takes_a_fourier_waveform():
+    doc = _doc(TINY)
+    doc["stage"][1]["harmonics"] = [[0.0, 1e-4, 0.0, 0.0], [0.0, 0.0, 0.0, -5e-5]]
+    v = scenefile.parse(doc).stages[1].vibration
+    assert v.harmonics == ((0.0, 1e-4, 0.0, 0.0), (0.0, 0.0, 0.0, -5e-5))
 
 
 def test_a_vibration_given_in_cycles_lasts_cycles_periods():

@@ -28,7 +28,10 @@ class Vibration:
     its left and right walls; :func:`jaxballast.box_polygons`); `amplitude` ``(A_x, A_y)``
     (m, >= 0, not both 0); `frequency` (Hz, > 0); `phase` ``(phi_x, phi_y)`` (rad; a quarter
     period apart gives an ellipse); `duration` (s, > 0) of the vibration including both ramps;
-    `ramp` (s, ``0 <= ramp <= duration / 2``) of the amplitude's rise and fall.
+    `ramp` (s, ``0 <= ramp <= duration / 2``) of the amplitude's rise and fall;
+    `harmonics` a Fourier waveform added to the sinusoid: one ``(S_x, S_y, C_x, C_y)`` (m)
+    per harmonic ``k = 1, 2, ...`` of `frequency`, the sine and cosine coefficients of
+    :meth:`jaxballast.Scene.with_harmonics` (default none).
     """
 
     bodies: tuple[int, ...] = (0,)
@@ -37,6 +40,7 @@ class Vibration:
     phase: tuple[float, float] = (0.0, 0.0)
     duration: float = 0.5
     ramp: float = 0.05
+    harmonics: tuple[tuple[float, float, float, float], ...] = ()
 
     def __post_init__(self):
         bodies = tuple(self.bodies)
@@ -51,6 +55,7 @@ class Vibration:
                 raise ValueError(f"Vibration.{name} must be two finite numbers (x, y); got "
                                  f"{getattr(self, name)!r}")  # fmt: skip
             object.__setattr__(self, name, pair)
+        object.__setattr__(self, "harmonics", _harmonics(self.harmonics))
         if min(self.amplitude) < 0 or max(self.amplitude) == 0:
             raise ValueError(
                 f"Vibration.amplitude must be >= 0 (m) and not both 0; got {self.amplitude!r}"
@@ -68,8 +73,36 @@ class Vibration:
     @property
     def peak_acceleration(self) -> float:
         """``Gamma = A (2 pi nu)^2 / g`` of the larger amplitude (-): the usual measure of a
-        vibration's strength (a bed lifts off a vertically vibrated base above 1)."""
-        return max(self.amplitude) * (2 * math.pi * self.frequency) ** 2 / _G
+        vibration's strength (a bed lifts off a vertically vibrated base above 1). With
+        harmonics, the largest ``|x''(t)| / g`` of either axis over a period (sampled at
+        4096 points on the plateau)."""
+        w = 2 * math.pi * self.frequency
+        if not self.harmonics:
+            return max(self.amplitude) * w**2 / _G
+        t = np.arange(4096) / (4096 * self.frequency)
+        k = np.arange(1, len(self.harmonics) + 1)[:, None]
+        c = np.asarray(self.harmonics)  # (H, 4)
+        peak = 0.0
+        for axis in range(2):
+            wave = c[:, axis, None] * np.sin(k * w * t) + c[:, 2 + axis, None] * np.cos(k * w * t)
+            acc = -self.amplitude[axis] * w**2 * np.sin(w * t + self.phase[axis])
+            acc = acc - np.sum((k * w) ** 2 * wave, axis=0)
+            peak = max(peak, float(np.max(np.abs(acc))))
+        return peak / _G
+
+
+def _harmonics(value) -> tuple[tuple[float, float, float, float], ...]:
+    """`Vibration.harmonics` as a tuple of 4-tuples of finite floats."""
+    try:
+        rows = tuple(tuple(float(x) for x in row) for row in value)
+    except (TypeError, ValueError):
+        rows = None
+    if rows is None or not all(len(r) == 4 and all(map(math.isfinite, r)) for r in rows):
+        raise ValueError(
+            "Vibration.harmonics must be a list of (S_x, S_y, C_x, C_y), four finite numbers "
+            f"(m) per harmonic; got {value!r}"
+        )
+    return rows
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,10 +192,18 @@ def vibrated_scene(scene: Scene, vibration: Vibration, t0: float) -> Scene:
     for b in vibration.bodies:
         amplitude[b, :2] = vibration.amplitude
         phase[b, :2] = vibration.phase
-    return scene.with_motion(
+    shaken = scene.with_motion(
         amplitude=amplitude, frequency=vibration.frequency, phase=phase, t_start=t0,
         t_end=t0 + vibration.duration, ramp=vibration.ramp,
     )  # fmt: skip
+    if not vibration.harmonics:
+        return shaken.with_harmonics(None)  # an earlier stage's waveform does not carry on
+    c = np.asarray(vibration.harmonics)  # (H, 4)
+    sine = np.zeros((scene.n_boundaries, len(c), 3))
+    cosine = np.zeros_like(sine)
+    for b in vibration.bodies:
+        sine[b, :, :2], cosine[b, :, :2] = c[:, :2], c[:, 2:]
+    return shaken.with_harmonics(sine, cosine)
 
 
 def bed_measure(scene: Scene, state: State) -> tuple[float, float]:
