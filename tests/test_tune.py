@@ -86,80 +86,53 @@ def test_the_gradients_in_phase_and_direction_match_central_differences(bed):
                                 direction=(0.0, 2.0))  # fmt: skip
 
 
-def _waveform(bed, duration=DURATION, **kw):
+def _waveform(bed, duration=DURATION, harmonics=False, **kw):
     """The objective of the base's height at 7 keyframes over the horizon (a waveform; the
     path rests at each keyframe, from the reference pose at the start), and a start; `kw`
-    goes to :func:`jaxballast.compaction_objective` (default: the explicit scheme at DT)."""
+    goes to :func:`jaxballast.compaction_objective` (default: the explicit scheme at DT).
+    With `harmonics`, a Fourier waveform on 35 Hz adds to the path (10 ms ramps): the sine
+    and cosine coefficients of harmonics 1-3 of the base's height follow the 7 heights in
+    the parameters (13 in all, m)."""
     scene, state = bed
     times = float(state.t) + np.linspace(0.0, duration, 8)  # s: 8 keyframes, the first fixed
-    kw = {"dt": DT} | kw
+    kw = {"dt": DT} | kw | ({"ramp": 0.01} if harmonics else {})
 
-    def obj(heights, adjoint=None):  # (7,) m
-        path = jnp.zeros((scene.n_boundaries, 8, 3)).at[0, 1:, 1].set(heights)
+    def obj(u, adjoint=None):  # (7,) or (13,) m
+        path = jnp.zeros((scene.n_boundaries, 8, 3)).at[0, 1:, 1].set(u[:7])
         moved = scene.with_path(times, path)
+        if harmonics:
+            waves = jnp.zeros((2, scene.n_boundaries, 3, 3)).at[:, 0, :, 1].set(u[7:].reshape(2, 3))
+            moved = moved.with_harmonics(waves[0], waves[1])
         return jb.compaction_objective(
             moved, state, 35.0, 0.0, duration=duration, n_saves=10, adjoint=adjoint, **kw
         )[0]  # fmt: skip
 
     h0 = 4e-4 * np.sin(np.linspace(1.0, 6.0, 7))  # m: about a period and a half up and down
-    return obj, h0
+    c0 = np.array([3e-4, 1e-4, -5e-5, -1e-4, 5e-5, 2e-5])  # m: sines of k = 1..3, then cosines
+    return obj, np.concatenate([h0, c0]) if harmonics else h0
 
 
-def test_a_waveform_of_many_keyframes_has_reverse_mode_gradients_that_match_differences(bed):
-    """Many parameters, reverse mode: one checkpointed-adjoint gradient for all 7 keyframe
-    heights of a waveform, against central differences for two of them."""
-    obj, h0 = _waveform(bed)
-    value, grad = jax.value_and_grad(obj)(jnp.asarray(h0))
-    assert np.isfinite(float(value)) and grad.shape == (7,) and np.all(np.isfinite(grad))
-    for i in (1, 4):
-        _agrees_on_a_plateau(lambda u: obj(jnp.asarray(u)), h0, grad, i, np.logspace(-8, -11, 4))
-
-
-def _fourier(bed, **kw):
-    """The objective of a Fourier waveform of the base's height on 35 Hz: the sine and
-    cosine coefficients of harmonics 1-3 (6 parameters, m), under 10 ms ramps; and a start."""
-    scene, state = bed
-
-    def obj(coeffs, adjoint=None):  # (6,) m: sines of k = 1..3, then cosines
-        waves = jnp.zeros((2, scene.n_boundaries, 3, 3)).at[:, 0, :, 1].set(coeffs.reshape(2, 3))
-        moved = scene.with_harmonics(waves[0], waves[1])
-        return jb.compaction_objective(
-            moved, state, 35.0, 0.0, duration=DURATION, dt=DT, n_saves=10, ramp=0.01,
-            adjoint=adjoint, **kw,
-        )[0]  # fmt: skip
-
-    c0 = np.array([3e-4, 1e-4, -5e-5, -1e-4, 5e-5, 2e-5])
-    return obj, c0
-
-
-def test_a_fourier_waveform_has_reverse_mode_gradients_that_match_differences(bed):
-    """Many parameters, reverse mode: one checkpointed-adjoint gradient for the 6 Fourier
-    coefficients of the base's waveform, against central differences for a sine and a
-    cosine coefficient."""
-    obj, c0 = _fourier(bed)
-    value, grad = jax.value_and_grad(obj)(jnp.asarray(c0))
-    assert np.isfinite(float(value)) and grad.shape == (6,) and np.all(np.isfinite(grad))
-    assert np.all(np.asarray(grad) != 0.0)  # every harmonic moves the bed
-    for i in (0, 4):
-        _agrees_on_a_plateau(lambda u: obj(jnp.asarray(u)), c0, grad, i, np.logspace(-8, -11, 4))
-
-
-@pytest.mark.slow  # CI: the Fourier coefficients' reverse mode against differences, above
-def test_a_fourier_waveforms_forward_mode_gradient_equals_its_reverse_mode_gradient(bed):
-    obj, c0 = _fourier(bed)
-    value, grad = jax.value_and_grad(obj)(jnp.asarray(c0))
-    v_fwd, g_fwd = forward_value_and_grad(lambda u: obj(u, diffrax.ForwardMode()))(c0)
-    assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
-    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(grad), rtol=1e-8)
+def test_a_waveform_of_keyframes_and_harmonics_has_reverse_mode_gradients_that_match_differences(
+    bed,
+):
+    """Many parameters, reverse mode: one checkpointed-adjoint gradient for the 7 keyframe
+    heights and the 6 Fourier coefficients of the base's waveform, against central
+    differences for two keyframes, a sine and a cosine coefficient."""
+    obj, u0 = _waveform(bed, harmonics=True)
+    value, grad = jax.value_and_grad(obj)(jnp.asarray(u0))
+    assert np.isfinite(float(value)) and grad.shape == (13,) and np.all(np.isfinite(grad))
+    assert np.all(np.asarray(grad[7:]) != 0.0)  # every harmonic moves the bed
+    for i in (1, 4, 7, 11):
+        _agrees_on_a_plateau(lambda u: obj(jnp.asarray(u)), u0, grad, i, np.logspace(-8, -11, 4))
 
 
 @pytest.mark.slow  # CI: forward mode against reverse mode for (f, A), and the differences above
 def test_a_waveforms_forward_mode_gradient_equals_its_reverse_mode_gradient(bed):
-    """Seven jvps (vmapped, ``diffrax.ForwardMode``) give the reverse-mode gradient of the
-    waveform's keyframe heights."""
-    obj, h0 = _waveform(bed)
-    value, grad = jax.value_and_grad(obj)(jnp.asarray(h0))
-    v_fwd, g_fwd = forward_value_and_grad(lambda u: obj(u, diffrax.ForwardMode()))(h0)
+    """Thirteen jvps (vmapped, ``diffrax.ForwardMode``) give the reverse-mode gradient of the
+    waveform's keyframe heights and Fourier coefficients."""
+    obj, u0 = _waveform(bed, harmonics=True)
+    value, grad = jax.value_and_grad(obj)(jnp.asarray(u0))
+    v_fwd, g_fwd = forward_value_and_grad(lambda u: obj(u, diffrax.ForwardMode()))(u0)
     assert float(v_fwd) == pytest.approx(float(value), rel=1e-12)
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(grad), rtol=1e-8)
 
