@@ -143,3 +143,30 @@ def agrees_on_a_plateau(check, steps, run: int = 2) -> list[bool]:
 def has_plateau(flags, run: int = 2) -> bool:
     """`run` neighbouring True flags."""
     return len(flags) >= run and all(flags[-run:])
+
+
+def interrupt_run(monkeypatch, scene_file, folder, stop) -> None:
+    """Run `scene_file` with its checkpoints in `folder` and press Ctrl-C (a
+    ``KeyboardInterrupt``) just after the chunk checkpoint for which ``stop(path, n)`` holds
+    (``n`` the checkpoints written to ``path`` so far); the real writer is put back after."""
+    import pytest
+
+    from jaxballast import _io, scenefile
+
+    real = _io.checkpoint_writer
+
+    def interrupting(path, every=None):
+        write, calls = real(path, every), []
+
+        def call(ckpt):
+            write(ckpt)
+            calls.append(1)
+            if stop(path, len(calls)):
+                raise KeyboardInterrupt
+
+        return call
+
+    monkeypatch.setattr(_io, "checkpoint_writer", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        scenefile.run(scene_file, checkpoints=folder)
+    monkeypatch.setattr(_io, "checkpoint_writer", real)

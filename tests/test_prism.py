@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 import shapely
-from helpers import to_shapely
+from helpers import interrupt_run, to_shapely
 
 import jaxballast as jb
 from jaxballast import scenefile
@@ -175,22 +175,9 @@ def test_a_lifted_fill_interrupted_in_its_second_lift_resumes_from_the_first(tmp
     sf = scenefile.parse(doc)
     (full,) = scenefile.run(sf)
     assert full.metrics["lifts"] == 2
-    folder, real = tmp_path / "ckpt", _io.checkpoint_writer
-
-    def interrupting(path, every=None):
-        write = real(path, every)
-
-        def call(ckpt):
-            write(ckpt)
-            if any(folder.glob("stage-1.lift-*.npz")):  # in the second lift
-                raise KeyboardInterrupt
-
-        return call
-
-    monkeypatch.setattr(_io, "checkpoint_writer", interrupting)
-    with pytest.raises(KeyboardInterrupt):
-        scenefile.run(sf, checkpoints=folder)
-    monkeypatch.setattr(_io, "checkpoint_writer", real)
+    folder = tmp_path / "ckpt"
+    in_second_lift = lambda path, n: any(folder.glob("stage-1.lift-*.npz"))  # noqa: E731
+    interrupt_run(monkeypatch, sf, folder, in_second_lift)
     assert sorted(p.name for p in folder.iterdir()) == [
         "scene.json", "stage-1.lift-0001.npz", "stage-1.partial.npz",
     ]  # fmt: skip

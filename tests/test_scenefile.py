@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import interrupt_run
 
 import jaxballast as jb
 from jaxballast import cli, scenefile
@@ -411,23 +412,7 @@ def test_an_interrupted_run_resumes_from_its_checkpoints_bit_for_bit(tmp_path, m
     sf = scenefile.parse(_doc(TINY))
     full = scenefile.run(sf)
     folder = tmp_path / "ckpt"
-    real = _io.checkpoint_writer
-
-    def interrupting(path, every=None):
-        write, calls = real(path, every), []
-
-        def call(ckpt):
-            write(ckpt)
-            calls.append(1)
-            if "stage-2" in str(path) and len(calls) == 2:
-                raise KeyboardInterrupt
-
-        return call
-
-    monkeypatch.setattr(_io, "checkpoint_writer", interrupting)
-    with pytest.raises(KeyboardInterrupt):
-        scenefile.run(sf, checkpoints=folder)
-    monkeypatch.setattr(_io, "checkpoint_writer", real)
+    interrupt_run(monkeypatch, sf, folder, lambda path, n: "stage-2" in str(path) and n == 2)
     assert sorted(p.name for p in folder.iterdir()) == [
         "scene.json", "stage-1.done.npz", "stage-2.partial.npz",
     ]  # fmt: skip
