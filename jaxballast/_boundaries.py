@@ -7,6 +7,7 @@ directions (grain vertices against boundary edges, boundary corners against grai
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -124,12 +125,14 @@ class Motion(eqx.Module):
             values.append(c.reshape(-1))
         return bool(np.any(np.concatenate(values) != 0.0))
 
+    def replace(self, **changes) -> Motion:
+        """The same motion with the fields in `changes` (by name) replaced, checked again."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return Motion(**(fields | changes))
+
     def harmonic_offset(self, t, w, s, ds) -> tuple[Float[Array, "B 3"], Float[Array, "B 3"]]:
         """The harmonics' offset and rate ``(B, 3)`` at ``t`` (s), for angular frequencies
-        `w` ``(B, 1)`` (rad/s) and the envelope `s`, `ds`; zeros without harmonics."""
-        if self.harmonic_sin is None:
-            z = jnp.zeros_like(self.pose0)
-            return z, z
+        `w` ``(B, 1)`` (rad/s) and the envelope `s`, `ds` (the motion has harmonics)."""
         k = jnp.arange(1, self.harmonic_sin.shape[1] + 1, dtype=self.pose0.dtype)
         kw = k[None, :, None] * w[:, :, None]  # (B, H, 1) rad/s
         arg = kw * (t - self.t_start)
@@ -228,26 +231,27 @@ def _harmonics(sine, cosine, nb: int):
     None: zeros like the other)."""
     if sine is None and cosine is None:
         return None, None
-    given = {}
-    for name, value in (("harmonic_sin", sine), ("harmonic_cos", cosine)):
-        if value is None:
-            continue
-        arr = _as_float_array(f"Motion.{name}", value)
-        if arr.ndim != 3 or arr.shape[0] != nb or arr.shape[1] < 1 or arr.shape[2] != 3:
-            raise ValueError(
-                f"Motion.{name} must have shape ({nb}, H, 3) (bodies, harmonics H >= 1, axes); "
-                f"got {arr.shape}"
-            )
-        _check_values(f"Motion.{name}", arr, "finite (m, m, rad)")
-        given[name] = arr
-    sine = given["harmonic_sin"] if sine is not None else jnp.zeros_like(given["harmonic_cos"])
-    cosine = given["harmonic_cos"] if cosine is not None else jnp.zeros_like(sine)
+    sine, cosine = (None if v is None else _harmonic(f"Motion.{name}", v, nb)
+                    for name, v in (("harmonic_sin", sine), ("harmonic_cos", cosine)))  # fmt: skip
+    sine = jnp.zeros_like(cosine) if sine is None else sine
+    cosine = jnp.zeros_like(sine) if cosine is None else cosine
     if sine.shape != cosine.shape:
         raise ValueError(
             "Motion.harmonic_sin and Motion.harmonic_cos must have the same shape (bodies, "
             f"harmonics, axes); got {sine.shape} and {cosine.shape}"
         )
     return sine, cosine
+
+
+def _harmonic(owner: str, value, nb: int):
+    arr = _as_float_array(owner, value)
+    if arr.ndim != 3 or arr.shape[0] != nb or arr.shape[1] < 1 or arr.shape[2] != 3:
+        raise ValueError(
+            f"{owner} must have shape ({nb}, H, 3) (bodies, harmonics H >= 1, axes); got "
+            f"{arr.shape}"
+        )
+    _check_values(owner, arr, "finite (m, m, rad)")
+    return arr
 
 
 def _rise(tau, ramp):

@@ -120,20 +120,9 @@ class Scene(eqx.Module):
         The configuration follows the motion: a non-zero (or traced) amplitude sets
         ``moving_boundaries=True``; with zero amplitude the current setting is kept (a
         ``True`` never silently turns off; use ``with_config(moving_boundaries=False)``)."""
-        m = self.motion
-        motion = Motion(
-            m.pose0,
-            m.amplitude if amplitude is None else amplitude,
-            m.frequency if frequency is None else frequency,
-            m.phase if phase is None else phase,
-            m.t_start if t_start is None else t_start,
-            m.t_end if t_end is None else t_end,
-            m.ramp if ramp is None else ramp,
-            m.path_times,
-            m.path,
-            m.harmonic_sin,
-            m.harmonic_cos,
-        )
+        given = dict(amplitude=amplitude, frequency=frequency, phase=phase, t_start=t_start,
+                     t_end=t_end, ramp=ramp)  # fmt: skip
+        motion = self.motion.replace(**{k: v for k, v in given.items() if v is not None})
         return self._moved(motion)
 
     def with_path(self, times, offsets) -> Scene:
@@ -142,12 +131,7 @@ class Scene(eqx.Module):
         `offsets` ``(B, K, 3)`` from the reference poses (m, m, rad), e.g. a tamping tine's
         penetrate, squeeze, hold and withdraw. ``times=None, offsets=None`` removes the path.
         The vibration (:meth:`with_motion`) adds to it. Values may be traced."""
-        m = self.motion
-        motion = Motion(
-            m.pose0, m.amplitude, m.frequency, m.phase, m.t_start, m.t_end, m.ramp, times,
-            offsets, m.harmonic_sin, m.harmonic_cos,
-        )  # fmt: skip
-        return self._moved(motion)
+        return self._moved(self.motion.replace(path_times=times, path=offsets))
 
     def with_harmonics(self, sine, cosine=None) -> Scene:
         """The same scene with a Fourier waveform of the boundary bodies on the frequencies
@@ -156,12 +140,7 @@ class Scene(eqx.Module):
         vibration's envelope (start, end, ramps). A missing `cosine` is zeros;
         ``sine=None, cosine=None`` removes the harmonics. Values may be traced: a waveform's
         coefficients are many parameters for one reverse-mode gradient."""
-        m = self.motion
-        motion = Motion(
-            m.pose0, m.amplitude, m.frequency, m.phase, m.t_start, m.t_end, m.ramp,
-            m.path_times, m.path, sine, cosine,
-        )  # fmt: skip
-        return self._moved(motion)
+        return self._moved(self.motion.replace(harmonic_sin=sine, harmonic_cos=cosine))
 
     def _moved(self, motion: Motion) -> Scene:
         config = self.config

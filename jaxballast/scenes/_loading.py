@@ -18,7 +18,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import metrics
-from .._boundaries import Motion
 from .._contacts import with_new_boundaries
 from .._dynamics import start_tools
 from .._geometry import concat_shapes, pack_shapes, world_vertices
@@ -146,18 +145,15 @@ def add_boundary(
         )
     new, centroid = pack_shapes([polygon], None, zone_fraction, cap, kinematic=[True])
     m = scene.motion
-    pose = np.array([[centroid[0, 0], centroid[0, 1], 0.0]])
+    pose = jnp.asarray([[centroid[0, 0], centroid[0, 1], 0.0]])
 
     def grow(a):  # one more body, at rest
         return None if a is None else jnp.concatenate([a, jnp.zeros((1,) + a.shape[1:])])
 
-    motion = Motion(
-        jnp.concatenate([m.pose0, jnp.asarray(pose)]),
-        jnp.concatenate([m.amplitude, jnp.zeros((1, 3))]),
-        jnp.concatenate([m.frequency, jnp.zeros(1)]),
-        jnp.concatenate([m.phase, jnp.zeros((1, 3))]),
-        m.t_start, m.t_end, m.ramp, m.path_times, grow(m.path), grow(m.harmonic_sin),
-        grow(m.harmonic_cos),
+    motion = m.replace(
+        pose0=jnp.concatenate([m.pose0, pose]), amplitude=grow(m.amplitude),
+        frequency=grow(m.frequency), phase=grow(m.phase), path=grow(m.path),
+        harmonic_sin=grow(m.harmonic_sin), harmonic_cos=grow(m.harmonic_cos),
     )  # fmt: skip
     nb = scene.n_boundaries
     bigger = dataclasses.replace(scene, shapes=concat_shapes(scene.shapes, new), motion=motion)
