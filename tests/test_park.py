@@ -346,6 +346,7 @@ def test_resampling_is_exact_for_a_quadratic():
     assert np.max(np.abs(y1 - cubic(-0.5 * h))) > 1e-7
 
 
+@pytest.mark.slow  # CI: adaptive Park on the save grid, against explicit (test_driver)
 def test_adaptive_park_runs_and_converges_with_tolerance():
     """Three squares dropped 1 to 4 mm onto the floor bounce and settle (beta = 0.3, 40 ms).
     With ``PIDController(rtol, atol = rtol/100)`` Park reaches the end, rejects some steps

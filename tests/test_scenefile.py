@@ -134,7 +134,7 @@ def test_a_load_stage_loads_a_sleeper_on_the_bed_and_reports_settlement_per_cycl
 
     path.write_text(_toml(doc))
     out = tmp_path / "result"
-    assert cli.main(["run", str(path), "--out", str(out), "--animate"]) == 0
+    assert cli.main(["run", str(path), "--out", str(out)]) == 0  # animation: the run test's
     stages = _json.loads((out / "metrics.json").read_text())["stages"]
     load = stages[-1]
     assert load["kind"] == "load" and load["t_end"] == pytest.approx(
@@ -147,7 +147,6 @@ def test_a_load_stage_loads_a_sleeper_on_the_bed_and_reports_settlement_per_cycl
     assert np.all(np.isnan(series["tool0_y"][first]))  # no sleeper during the fill
     assert np.all(np.isfinite(series["tool0_y"][second]))
     assert np.all(series["boundary_3_fy"][second][1:] >= 0.0)  # the grains hold it up
-    assert (out / "animation.gif").read_bytes()[:6] == b"GIF89a"
     scene, state = jb.load(out / "state.npz")
     assert scene.tools is not None and state.tools.q.shape == (1, 3)
 

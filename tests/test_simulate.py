@@ -102,6 +102,7 @@ def stack(trees):
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
 
 
+@pytest.mark.slow  # CI: test_ensemble's members against runs one by one
 def test_vmap_over_scenes_matches_runs_one_by_one():
     betas, frictions = (0.3, 0.6, 0.9), (0.2, 0.5, 0.8)
     scenes, states = [], []
@@ -178,6 +179,7 @@ def _probe(scene, q0, theta):
     return float(sol.final.q[0, 1]), np.concatenate([y < 0, (y < 0) & pushing], 1)
 
 
+@pytest.mark.slow  # CI: the damping's forward mode (test_explicit) and test_tune's FD checks
 @pytest.mark.parametrize("corner", [False, True], ids=["face_on", "corner_first"])
 def test_gradient_of_rebound_height_matches_finite_differences(corner):
     scene, q0 = drop_scene(corner)

@@ -251,43 +251,42 @@ def _preloaded_height(adjoint=None, solver=None, dt=DT):
     return scene, height
 
 
-def test_the_gradient_in_the_preload_is_the_static_compliance_and_matches_differences():
-    """The sleeper's height after it settles under a preload ``P`` (N/m), differentiated in
-    ``P`` by forward mode through the run: equal to central differences in float64, and to
-    the static compliance ``dy/dP = -1/c`` of its rest height (two contacts in series above
-    and below the grain, :func:`rest_height`) to within 1 % (the run has nearly settled)."""
-    scene, height = _preloaded_height()
-    _, forward = _preloaded_height(diffrax.ForwardMode())
-    y, dy = jax.jvp(forward, (P,), (1.0,))
-    assert float(y) == pytest.approx(float(height(P)), abs=1e-15)
-    compliance = rest_height(scene, P + 1.0)[0] - rest_height(scene, P)[0]  # linear in P
-    assert float(dy) == pytest.approx(compliance, rel=0.01), (float(dy), compliance)
-    fd = [(float(height(P + h)) - float(height(P - h))) / (2 * h) for h in (10.0, 1.0)]
-    assert any(abs(d - float(dy)) <= 1e-4 * abs(float(dy)) for d in fd), (fd, float(dy))
-
-
-def test_the_gradient_in_the_cyclic_load_at_its_peak_is_the_compliance_and_matches_differences():
+def test_the_gradients_in_the_preload_and_the_cyclic_load_are_the_compliance_and_differences():
     """The sleeper's height at the second peak of a slow (5 Hz) cyclic load ``F_c`` (N/m)
-    over its preload, differentiated in ``F_c`` by forward mode: quasi-static, so equal to
-    the static compliance ``-1/c`` to within 2 %, and to central differences in float64."""
+    over its preload ``P`` (N/m), differentiated in both by forward mode through the run
+    (one program for the two tangents): the run is quasi-static and has nearly settled, so
+    each derivative is the static compliance ``dy/dP = -1/c`` of the rest height (two
+    contacts in series above and below the grain, :func:`rest_height`) to within 1 %, and
+    equal to central differences in float64."""
     scene, state = sleeper_scene(
         jb.Tools([3], free="y", mass=M, force=[0, -P, 0], frequency=5.0, t_start=0.0)
     )
 
-    def height(f_c, adjoint=None):  # at t = 0.3 s, where (1 - cos 2 pi 5 t) / 2 = 1
-        loaded = eqx.tree_at(lambda s: s.tools.cyclic, scene, jnp.stack([0.0, -f_c, 0.0])[None])
+    def height(u, adjoint=None):  # u = (P, F_c); at t = 0.3 s, where (1 - cos 2 pi 5 t) / 2 = 1
+        loaded = eqx.tree_at(
+            lambda s: (s.tools.force, s.tools.cyclic), scene,
+            (jnp.stack([0.0, -u[0], 0.0])[None], jnp.stack([0.0, -u[1], 0.0])[None]),
+        )  # fmt: skip
         sol = jb.solve(loaded, state, 0.3, DT, n_saves=40, series=True, adjoint=adjoint)
         return sol.final.tools.q[0, 1]
 
-    f0 = 3000.0
-    y, dy = jax.jvp(lambda f: height(f, diffrax.ForwardMode()), (f0,), (1.0,))
-    assert float(y) == pytest.approx(float(height(f0)), abs=1e-15)
-    compliance = rest_height(scene, P + 1.0)[0] - rest_height(scene, P)[0]
-    print("cyclic: dy/dF_c", float(dy), "compliance", compliance)
-    assert float(dy) == pytest.approx(compliance, rel=0.02), (float(dy), compliance)
-    fd = [(float(height(f0 + h)) - float(height(f0 - h))) / (2 * h) for h in (10.0, 1.0)]
-    print("cyclic: differences", fd)
-    assert any(abs(d - float(dy)) <= 1e-4 * abs(float(dy)) for d in fd), (fd, float(dy))
+    u0 = np.array([P, 3000.0])
+    forward = lambda u: height(u, diffrax.ForwardMode())  # noqa: E731
+    y = float(height(jnp.asarray(u0)))
+    grad = np.asarray(jax.jacfwd(forward)(jnp.asarray(u0)))
+    assert float(forward(jnp.asarray(u0))) == pytest.approx(y, abs=1e-15)
+    compliance = rest_height(scene, P + 1.0)[0] - rest_height(scene, P)[0]  # linear in P
+    print("dy/dP, dy/dF_c", grad, "compliance", compliance)
+    np.testing.assert_allclose(grad, compliance, rtol=0.01)
+    for i in (0, 1):
+        e = np.eye(2)[i]
+        fd = [
+            (float(height(jnp.asarray(u0 + h * e))) - float(height(jnp.asarray(u0 - h * e))))
+            / (2 * h)
+            for h in (10.0, 1.0)
+        ]
+        print("differences", i, fd)
+        assert any(abs(d - grad[i]) <= 1e-4 * abs(grad[i]) for d in fd), (i, fd, grad[i])
 
 
 @pytest.mark.slow  # CI: forward mode and differences above; reverse mode: test_tune (no tools)

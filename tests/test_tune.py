@@ -291,30 +291,32 @@ def test_a_gradient_that_does_not_predict_the_objective_is_caught_and_replaced()
     assert out.best.frequency == pytest.approx(40.0, abs=1.0)
 
 
-def _ensemble_beds():
-    from jaxballast.scenes import FillSpec, fill_members
+def _ensemble_beds(bed):
+    """Two members: the module's bed, and the same bed with its grains set moving (0.05 m/s
+    across, 0.02 m/s up, 1 rad/s), stacked (equal tables, so nothing is padded and each
+    member's own objective is the program the single-bed tests compile)."""
+    scene, state = bed
+    v = jnp.broadcast_to(jnp.array([0.05, 0.02, 1.0]), state.q.shape)
+    stirred = jb.initial_state(scene, state.q, v, t=state.t)
+    return jb.stack_members([scene, scene], [state, stirred])
 
-    scenes, states = fill_members(  # seed 1 poured into seed 0's box: members share it
-        FillSpec(n_grains=6), (0, 1), jb.Params(friction=0.6), t_max=1.0, accuracy="stable"
-    )
-    return jb.stack_members(scenes, states)
 
-
-def test_the_ensemble_objective_is_the_mean_of_its_members():
-    scene_b, state_b = _ensemble_beds()
-    kw = dict(duration=0.02, dt=DT, n_saves=10)
+def test_the_ensemble_objective_is_the_mean_of_its_members(bed):
+    scene_b, state_b = _ensemble_beds(bed)
+    kw = dict(duration=DURATION, dt=DT, n_saves=10)
     mean, values = jb.ensemble_objective(scene_b, state_b, 35.0, 5e-4, **kw)
     assert values.shape == (2,) and float(mean) == pytest.approx(float(np.mean(values)))
-    for i in range(2):  # each member as the batch holds it (padded, buffers shared)
+    assert abs(float(values[1] - values[0])) > 1e-6  # the members differ
+    for i in range(2):  # each member as the batch holds it
         sc, st = jax.tree_util.tree_map(lambda a, i=i: a[i], (scene_b, state_b))
         one = jb.compaction_objective(sc, st, 35.0, 5e-4, **kw)[0]
         assert float(one) == pytest.approx(float(values[i]), abs=1e-12)
 
 
 @pytest.mark.slow  # CI: the mean above and the single bed's gradient checks
-def test_the_ensemble_objectives_gradient_is_the_mean_of_the_members_gradients():
-    scene_b, state_b = _ensemble_beds()
-    kw = dict(duration=0.02, dt=DT, n_saves=10)
+def test_the_ensemble_objectives_gradient_is_the_mean_of_the_members_gradients(bed):
+    scene_b, state_b = _ensemble_beds(bed)
+    kw = dict(duration=DURATION, dt=DT, n_saves=10)
     grad = jax.grad(lambda a: jb.ensemble_objective(scene_b, state_b, 35.0, a, **kw)[0])(5e-4)
     each = []
     for i in range(2):
