@@ -47,7 +47,7 @@ bad value is an error naming its key and the allowed range.
     rest = 1.0                 # s
     accuracy = 0.1
 
-    # a last stage may load a sleeper on the bed (jaxballast.scenes.Sleeper, load_sleeper):
+    # a stage may load a sleeper on the bed (jaxballast.scenes.Sleeper, load_sleeper):
     # [[stage]]
     # kind = "load"
     # cycles = 10              # periods of the cyclic load (or the drive); or duration (s)
@@ -62,6 +62,9 @@ bad value is an error naming its key and the allowed range.
     # kind = "tamp"
     # [stage.tamping]
     # frequency = 35.0         # Hz, the tines' vibration; amplitude (m), squeeze (m), times (s)
+    # Stages run in order after the fill, one tamp stage at most and none after a load. A
+    # load stage after a tamp or a load stage loads the sleeper already there (give its
+    # mass, axes and loads, not its size or x): tamp, stabilise, then cyclic traffic loads.
 
     # what `jaxballast tune` tunes (the first compaction's frequency and amplitude):
     # [tune]
@@ -87,6 +90,8 @@ import math
 import sys
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -157,7 +162,8 @@ class LoadStage:
     """Place a sleeper on the bed and load it (:func:`jaxballast.scenes.load_sleeper`): the
     `sleeper` (:class:`~jaxballast.scenes.Sleeper`: size, mass, preload, cyclic load,
     horizontal drive), the `duration` (s, > 0; or ``cycles`` of its load's period in the
-    file) and `accuracy`. The last stage of a file."""
+    file) and `accuracy`. After a tamp or a load stage it loads the sleeper already there
+    (its size and position are that sleeper's)."""
 
     sleeper: Sleeper
     duration: float
@@ -168,7 +174,9 @@ class LoadStage:
 class TampStage:
     """One tamping cycle beside a sleeper held above the bed
     (:func:`jaxballast.scenes.tamp`): the `tamping` (:class:`~jaxballast.scenes.Tamping`:
-    sleeper, tines, path times, vibration) and `accuracy`. The last stage of a file."""
+    sleeper, tines, path times, vibration) and `accuracy`. At most one, before any load
+    stage; the stages after it find its sleeper (held fixed) and its tines (withdrawn, at
+    rest)."""
 
     tamping: Tamping
     accuracy: float | str = DEFAULT_ACCURACY
@@ -338,12 +346,51 @@ def parse(doc: dict, where: str = "scene") -> SceneFile:
     built = tuple(_stage(s, f"{where}: [[stage]] {i + 1}") for i, s in enumerate(stages))
     if not isinstance(built[0], FillStage) or any(isinstance(s, FillStage) for s in built[1:]):
         raise SceneFileError(f"{where}: the first stage, and only the first, must be a fill")
-    if any(isinstance(s, (LoadStage, TampStage)) for s in built[:-1]):
-        raise SceneFileError(f"{where}: a load or tamp stage must be the last stage")
+    _check_order(built, stages, where)
     if prism is not None:  # a prism is centred on x = 0: a sleeper or tines default there
         built = tuple(_centred(s) for s in built)
     tune = _tune_spec(doc["tune"], where) if "tune" in doc else None
     return SceneFile(spec, params, built, n_saves, doc, grid, tune)
+
+
+_OWN_SIZE = ("width", "height", "x")  # a sleeper already in the scene keeps its own
+
+
+def _check_order(built, tables, where: str):
+    """After the fill, compact, tamp and load stages in any order, except: one tamp stage at
+    most, and none after a load stage (the track has its sleeper then). A load stage after
+    a tamp or a load stage loads the sleeper already there: its [stage.sleeper] must not
+    give that sleeper's size or position."""
+    sleeper = None  # the stage that put a sleeper in the scene
+    for i, (stage, table) in enumerate(zip(built, tables, strict=True)):
+        here = f"{where}: [[stage]] {i + 1}"
+        if isinstance(stage, TampStage):
+            if sleeper is not None:
+                raise SceneFileError(
+                    f"{here} (tamp): a tamp stage must come before any load or tamp stage "
+                    f"(stage {sleeper} put the sleeper in the scene)"
+                )
+            sleeper = i + 1
+        elif isinstance(stage, LoadStage):
+            if sleeper is not None:
+                given = [k for k in _OWN_SIZE if k in table.get("sleeper", {})]
+                if given:
+                    raise SceneFileError(
+                        f"{here} (load): [stage.sleeper] {given[0]} is the sleeper's own "
+                        f"(stage {sleeper} placed it); give only its mass, axes and loads"
+                    )
+            else:
+                sleeper = i + 1
+
+
+def _sleeper_after(stage, scene, sleeper: int | None) -> int | None:
+    """The sleeper's boundary index after `stage` ran (`scene` its result): the body a tamp
+    stage added first, the tool a load stage loaded; else unchanged."""
+    if isinstance(stage, TampStage):
+        return scene.n_boundaries - 3  # the sleeper, then the two tines (tamping_scene)
+    if isinstance(stage, LoadStage):
+        return int(np.asarray(scene.tools.bodies)[0])
+    return sleeper
 
 
 def _centred(stage):
@@ -519,6 +566,7 @@ def run(
         measure = bed_measure
         scene, state, _ = fill_scene(bed, scene_file.params)
     results = []
+    sleeper = None  # the boundary index of the sleeper a tamp or load stage put there
     for k, stage in enumerate(scene_file.stages, start=1):
         start = state
         done = None if folder is None else folder / f"stage-{k}.done.npz"
@@ -527,6 +575,7 @@ def run(
             result = load_tree(done, StageResult)
             results.append(result)
             scene, state = result.run.scene, result.run.final
+            sleeper = _sleeper_after(stage, scene, sleeper)
             continue
         ckpt = dict(on_chunk=None if partial is None else checkpoint_writer(partial, every))
         ckpt["resume"] = load_checkpoint(partial) if resume and partial.exists() else None
@@ -555,7 +604,8 @@ def run(
         elif isinstance(stage, LoadStage):
             loading = load_sleeper(
                 scene, state, stage.sleeper, stage.duration, accuracy=stage.accuracy,
-                n_saves=scene_file.n_saves, progress=progress, measure=measure, **ckpt,
+                n_saves=scene_file.n_saves, progress=progress, measure=measure, body=sleeper,
+                **ckpt,
             )  # fmt: skip
             out, start = loading.run, loading.initial
             scene, state = out.scene, out.final
@@ -592,6 +642,7 @@ def run(
                 peak_acceleration=stage.vibration.peak_acceleration,
             )  # fmt: skip
             results.append(StageResult("compact", out, _headline(out, summary), start))
+        sleeper = _sleeper_after(stage, scene, sleeper)
         if done is not None:
             save_tree(done, results[-1], overwrite=True)
             partial.unlink(missing_ok=True)

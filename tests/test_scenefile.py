@@ -87,8 +87,13 @@ def _load_stage(**sleeper):
     "edit, match",
     [
         (
-            lambda d: d["stage"].insert(1, _load_stage()),
-            r"a load or tamp stage must be the last stage",
+            lambda d: d["stage"].extend([_load_stage(), {"kind": "tamp"}]),
+            r"\[\[stage\]\] 4 \(tamp\): a tamp stage must come before any load or tamp stage "
+            r"\(stage 3 put",
+        ),
+        (
+            lambda d: d["stage"].extend([{"kind": "tamp"}, _load_stage()]),
+            r"\[\[stage\]\] 4 \(load\): \[stage.sleeper\] width is the sleeper's own",
         ),
         (
             lambda d: d["stage"].append(_load_stage(cyclic=0.0)),
@@ -156,9 +161,17 @@ _SMALL_TAMPING = {"sleeper_width": 0.1, "sleeper_height": 0.05, "tine_width": 0.
                   "penetrate": 0.1, "squeeze_time": 0.2, "hold": 0.05, "withdraw": 0.1}  # fmt: skip
 
 
-def test_a_tamp_stage_squeezes_ballast_under_the_sleeper(tmp_path):
+def test_a_tamp_stage_squeezes_ballast_under_the_sleeper_then_load_stages_load_it(tmp_path):
+    """fill, tamp, then two load stages on the tamped sleeper (released under a preload,
+    then a cyclic load on top): the track-maintenance order."""
     doc = _doc(TINY)
-    doc["stage"] = [doc["stage"][0], {"kind": "tamp", "tamping": dict(_SMALL_TAMPING)}]
+    release = {"kind": "load", "duration": 0.1, "sleeper": {"mass": 30.0, "preload": 200.0}}
+    traffic = _load_stage(preload=200.0, cyclic=300.0)
+    for key in ("width", "height"):
+        traffic["sleeper"].pop(key)
+    traffic["cycles"] = 1
+    tamping = dict(_SMALL_TAMPING, lift=0.002)  # released, it drops 2 mm onto the bed
+    doc["stage"] = [doc["stage"][0], {"kind": "tamp", "tamping": tamping}, release, traffic]
     doc["output"] = {"n_saves": 8}
     path = tmp_path / "tamp.toml"
     path.write_text(_toml(doc))
@@ -166,18 +179,33 @@ def test_a_tamp_stage_squeezes_ballast_under_the_sleeper(tmp_path):
     assert cli.main(["run", str(path), "--out", str(out)]) == 0
     import json as _json
 
-    fill, tamped = _json.loads((out / "metrics.json").read_text())["stages"]
+    fill, tamped, released, loaded = _json.loads((out / "metrics.json").read_text())["stages"]
     assert tamped["kind"] == "tamp"
     assert tamped["t_end"] == pytest.approx(fill["t_end"] + 0.45, abs=1e-4)
     # the tines pushed grains under the sleeper: less void in the region under it
     assert tamped["porosity_under_sleeper"] < tamped["porosity_under_sleeper_before"]
+    # the load stages load the tamped sleeper (no new body): it settles onto the bed
+    assert released["kind"] == loaded["kind"] == "load"
+    assert loaded["t_end"] == pytest.approx(tamped["t_end"] + 0.2, abs=1e-4)
+    assert len(loaded["cycle_settlement"]) == 1
+    print("settlement (m): released", released["sleeper_settlement"], "loaded",
+          loaded["sleeper_settlement"], loaded["cycle_settlement"])  # fmt: skip
+    assert 0.0 < released["sleeper_settlement"] < 0.01
+    assert np.isfinite(loaded["sleeper_settlement"])
+    series = jb.load_series(out / "series.csv")
+    after = series["stage"] >= 3
+    assert np.all(np.isnan(series["tool0_y"][series["stage"] <= 2]))
+    y = series["tool0_y"][after]  # continuous from stage to stage: no jump at the release
+    assert np.all(np.isfinite(y)) and np.max(np.abs(np.diff(y))) < 0.01
     scene, state = jb.load(out / "state.npz")
     assert scene.n_boundaries == 6 and scene.motion.path is not None
-    q, _ = jb.metrics.bodies(scene, state)  # the tines are back up, squeezed in
+    assert np.asarray(scene.tools.bodies).tolist() == [3]
+    q, _ = jb.metrics.bodies(scene, state)  # the tines are back up, squeezed in, at rest
     start = np.asarray(scene.motion.pose0)
     g = scene.n_grains
     np.testing.assert_allclose(q[g + 4, 1] - start[4, 1], 0.0, atol=1e-6)
     assert abs(float(q[g + 4, 0] - start[4, 0])) == pytest.approx(0.02, abs=0.0041)
+    assert not np.any(np.asarray(scene.motion.amplitude))  # their vibration stopped
 
 
 @pytest.mark.parametrize(

@@ -196,6 +196,32 @@ def test_bad_tools_are_refused_naming_the_field():
                  stepsize_controller=diffrax.PIDController(rtol=1e-3, atol=1e-6))  # fmt: skip
 
 
+def test_releasing_a_sleeper_keeps_its_pose_and_refuses_a_bad_body():
+    """:func:`jaxballast.scenes.release_sleeper` makes a boundary the loaded sleeper from
+    where it is, with the new loads, and stops every other vibration; a body that is not a
+    boundary, or a scene whose tools are other bodies, is refused naming the body."""
+    from jaxballast.scenes import Sleeper, release_sleeper
+
+    scene, state = sleeper_scene()
+    moved = scene.with_motion(amplitude=np.array([[0.0, 1e-3, 0.0]] * 4), frequency=35.0)
+    state = dataclasses.replace(state, t=jnp.asarray(0.01))
+    state = dataclasses.replace(state, tools=jb.ToolState(
+        jnp.array([[0.125, 0.08, 0.0]]), jnp.array([[0.0, -0.2, 0.0]])))  # fmt: skip
+    loaded = Sleeper(mass=50.0, preload=500.0, cyclic=100.0, frequency=5.0)
+    released, start = release_sleeper(moved, state, 3, loaded)
+    np.testing.assert_allclose(np.asarray(start.tools.q), [[0.125, 0.08, 0.0]], atol=0)
+    np.testing.assert_allclose(np.asarray(start.tools.v), [[0.0, -0.2, 0.0]], atol=0)
+    np.testing.assert_allclose(np.asarray(released.motion.pose0)[3], [0.125, 0.08, 0.0])
+    assert not np.any(np.asarray(released.motion.amplitude))
+    tl = released.tools
+    assert float(tl.mass[0]) == 50.0 and float(tl.force[0, 1]) == -500.0
+    assert float(tl.cyclic[0, 1]) == -100.0 and float(tl.t_start) == pytest.approx(0.01)
+    with pytest.raises(ValueError, match=r"body must be a boundary index in \[0, 4\); got 4"):
+        release_sleeper(scene, state, 4, loaded)
+    with pytest.raises(ValueError, match=r"tools are the boundary bodies \[3\]; the sleeper"):
+        release_sleeper(scene, state, 2, loaded)
+
+
 def test_a_scene_and_state_with_tools_save_and_load_bit_equal(tmp_path):
     scene, state = sleeper_scene()
     st = dataclasses.replace(

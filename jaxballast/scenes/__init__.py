@@ -18,6 +18,7 @@ from ._loading import Tamping as Tamping
 from ._loading import add_boundary as add_boundary
 from ._loading import bed_top_over as bed_top_over
 from ._loading import load_sleeper as load_sleeper
+from ._loading import release_sleeper as release_sleeper
 from ._loading import sleeper_on_bed as sleeper_on_bed
 from ._loading import tamp as tamp
 from ._loading import tamping_scene as tamping_scene
@@ -34,5 +35,5 @@ __all__ = [
     "prism_polygon", "prism_core", "prism_measure", "prism_scene", "Vibration", "Compaction",
     "compact", "vibrated_scene", "fill_in_lifts", "Lift",
     "bed_measure", "Sleeper", "Loading", "add_boundary", "sleeper_on_bed", "load_sleeper",
-    "bed_top_over", "Tamping", "Tamped", "tamp", "tamping_scene",
+    "bed_top_over", "Tamping", "Tamped", "tamp", "tamping_scene", "release_sleeper",
 ]  # fmt: skip

@@ -23,14 +23,14 @@ from .._dynamics import start_tools
 from .._geometry import concat_shapes, pack_shapes, world_vertices
 from .._scene import Scene
 from .._simulate import simulate
-from .._state import Run, State
+from .._state import Run, State, ToolState
 from .._timestep import DEFAULT_ACCURACY, step_for
 from .._tools import Tools
 from ._compact import bed_measure
 
 __all__ = [
     "Sleeper", "Loading", "add_boundary", "sleeper_on_bed", "load_sleeper", "bed_top_over",
-    "Tamping", "Tamped", "tamp", "tamping_scene",
+    "Tamping", "Tamped", "tamp", "tamping_scene", "release_sleeper",
 ]  # fmt: skip
 
 
@@ -217,6 +217,61 @@ def bed_top_over(scene: Scene, state: State, a: float, b: float) -> float | None
     return best
 
 
+def release_sleeper(scene: Scene, state: State, body: int, sleeper: Sleeper) -> tuple[Scene, State]:
+    """``scene`` and ``state`` with the boundary body `body` made the sleeper of a load
+    stage: a tool (:class:`~jaxballast.Tools`) free in ``sleeper.free``, of
+    ``sleeper.mass``, under its preload and cyclic load (from ``state.t``) and its drive, if
+    any. It starts from its pose and velocity in ``state`` (its reference pose moves there;
+    the velocity of its prescribed axes goes to zero), and every other vibration of the
+    scene stops: the tamping unit that held it, or an earlier stage's drive, has let go.
+    Its size and position are the body's own (``sleeper.width``, ``height`` and ``x`` are
+    not used). The scene may already have this body, and only it, as its tool."""
+    nb = scene.n_boundaries
+    if isinstance(body, bool) or not isinstance(body, (int, np.integer)) or not 0 <= body < nb:
+        raise ValueError(f"release_sleeper: body must be a boundary index in [0, {nb}); got "
+                         f"{body!r}")  # fmt: skip
+    if scene.tools is not None and [int(b) for b in np.asarray(scene.tools.bodies)] != [body]:
+        raise ValueError(
+            f"release_sleeper: the scene's tools are the boundary bodies "
+            f"{[int(b) for b in np.asarray(scene.tools.bodies)]}; the sleeper (body {body}) "
+            "must be its only tool"
+        )
+    q_all, v_all = (np.asarray(a) for a in metrics.bodies(scene, state))
+    pose, vel = q_all[scene.n_grains + body], v_all[scene.n_grains + body]
+    m = scene.motion
+    pose0 = np.asarray(m.pose0).copy()
+    pose0[body] = pose
+    path = None if m.path is None else np.asarray(m.path).copy()
+    if path is not None:
+        path[body] = 0.0  # its reference pose holds the offset it had
+    zeros = np.zeros_like(np.asarray(m.amplitude))
+    released = dataclasses.replace(
+        scene, motion=m.replace(pose0=jnp.asarray(pose0), path=path, amplitude=zeros)
+    ).with_tools(None)
+    if m.harmonic_sin is not None:
+        released = released.with_harmonics(None, None)
+    tools = Tools(
+        [body], free=sleeper.free, mass=sleeper.mass, force=[0.0, -sleeper.preload, 0.0],
+        cyclic=[0.0, -sleeper.cyclic, 0.0], frequency=sleeper.frequency,
+        t_start=float(state.t),
+    )  # fmt: skip
+    released = released.with_tools(tools)
+    if sleeper.drive_amplitude > 0:
+        amp = zeros.copy()
+        freq = np.asarray(released.motion.frequency).copy()
+        amp[body, 0], freq[body] = sleeper.drive_amplitude, sleeper.drive_frequency
+        released = released.with_motion(
+            amplitude=amp, frequency=freq, phase=0.0, t_start=float(state.t), t_end=math.inf,
+            ramp=0.0,
+        )  # fmt: skip
+    free = np.asarray(tools.free[0], bool)
+    dtype = state.q.dtype
+    start = ToolState(
+        jnp.asarray(pose[None], dtype), jnp.asarray(np.where(free, vel, 0.0)[None], dtype)
+    )
+    return released, dataclasses.replace(state, tools=start)
+
+
 def load_sleeper(
     scene: Scene,
     state: State,
@@ -230,22 +285,33 @@ def load_sleeper(
     measure=None,
     on_chunk=None,
     resume=None,
+    body: int | None = None,
 ) -> Loading:
     """Place `sleeper` on the bed of ``state`` (:func:`sleeper_on_bed`) and run `duration`
     s (> 0) of its loads. The bed's porosity before and after comes from ``measure(scene,
     state) -> (height, porosity)`` (default that of the library's bed region; needs a
-    container). Series are saved at `n_saves` times (the sleeper's pose is ``tool_q``)."""
+    container). Series are saved at `n_saves` times (the sleeper's pose is ``tool_q``).
+
+    With `body` (a boundary index of ``scene``), no sleeper is added: that body is the
+    sleeper (the one a tamping cycle held, or an earlier load stage loaded), released from
+    where it is with `sleeper`'s mass, axes and loads (:func:`release_sleeper`; its size and
+    position are its own), and its settlement is counted from its height at the start."""
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ValueError(f"load_sleeper: duration must be > 0 (s); got {duration!r}")
     measure = bed_measure if measure is None else measure
-    before = measure(scene, state)
-    gap = 1e-3  # m: the sleeper's bottom above the highest grain under it, when placed
-    loaded, state0, body = sleeper_on_bed(scene, state, sleeper, gap)
-    state0 = dataclasses.replace(state0, tools=start_tools(loaded, state0.t, state0.q.dtype))
+    before = measure(scene.with_tools(None), dataclasses.replace(state, tools=None))
+    if body is None:
+        gap = 1e-3  # m: the sleeper's bottom above the highest grain under it, when placed
+        loaded, state0, body = sleeper_on_bed(scene, state, sleeper, gap)
+        state0 = dataclasses.replace(state0, tools=start_tools(loaded, state0.t, state0.q.dtype))
+        y0 = float(np.asarray(loaded.motion.pose0)[body, 1])
+    else:
+        gap = 0.0
+        loaded, state0 = release_sleeper(scene, state, body, sleeper)
+        y0 = float(state0.tools.q[0, 1])
     run = _run_stage(
         loaded, state0, duration, dt, accuracy, n_saves, progress, on_chunk, resume
     )  # fmt: skip
-    y0 = float(np.asarray(loaded.motion.pose0)[body, 1])
     y1 = float(run.final.tools.q[0, 1])
     after = measure(run.scene.with_tools(None), dataclasses.replace(run.final, tools=None))
     times, settled = _per_cycle(run, sleeper, y0 - gap, float(state0.t), n_saves)
@@ -413,7 +479,7 @@ def tamping_scene(scene: Scene, state: State, tamping: Tamping):
         amp[b, 0] = tp.amplitude
         phase[b, 0] = 0.0 if side < 0 else math.pi
     freq = np.where(amp[:, 0] > 0, tp.frequency, 0.0)
-    scene = scene.with_path(times, path).with_motion(
-        amplitude=amp, frequency=freq, phase=phase, t_start=t0
+    scene = scene.with_path(times, path).with_motion(  # the tines stop with the cycle
+        amplitude=amp, frequency=freq, phase=phase, t_start=t0, t_end=float(times[-1])
     )  # fmt: skip
     return scene, state, (sleeper, tines[0][0], tines[1][0]), region, before
