@@ -1,7 +1,8 @@
 """Gradient tuning against a grid search of the same objective, judged on held-out beds.
 
     python experiments/tune_vs_grid.py [--grains 12] [--train 4] [--held-out 4]
-        [--horizon 0.05] [--grid 5] [--iterations 8] [--out experiments/results/tune_vs_grid]
+        [--horizon 0.05] [--grid 5] [--iterations 8] [--starts 0] [--no-check]
+        [--out experiments/results/tune_vs_grid]
 
 Beds of ``--grains`` grains (seeds 0 .. train-1 to tune on, the next ``--held-out`` seeds to
 judge on) are poured into one box and settled. The objective is
@@ -14,12 +15,14 @@ more compaction), within frequency 20-50 Hz, amplitude 0.1-1 mm and peak acceler
   acceleration limit are skipped); the best training value is the grid optimum.
 - **Tuning:** :func:`jaxballast.tune` in forward mode from the middle of the box, with the
   gradient check (:func:`jaxballast.gradient_check`, steps on differences when the gradient
-  fails it), ``--iterations`` iterations; the best iterate is the tuned point.
+  fails it; ``--no-check``: without), ``--iterations`` iterations; with ``--starts n``, a
+  global start of ``n x n`` points over the feasible set first; the best point seen is the
+  tuned point.
 
 Both points are then evaluated on the held-out beds. Reported: each point's training and
 held-out objective, the held-out beds' seed-to-seed spread at the grid optimum (the standard
 error of the held-out mean), and how many objective evaluations each method used (a
-gradient iteration counts as one evaluation plus the check's four). Prints a table and
+start point counts one, a gradient iteration one plus the check's four). Prints a table and
 writes ``<out>.json``.
 """
 
@@ -57,10 +60,23 @@ def main():
     ap.add_argument("--horizon", type=float, default=0.05)
     ap.add_argument("--grid", type=int, default=5)
     ap.add_argument("--iterations", type=int, default=8)
+    ap.add_argument(
+        "--starts",
+        type=int,
+        default=0,
+        help="a global start of STARTS x STARTS points first (0: none)",
+    )
+    ap.add_argument(
+        "--no-check",
+        action="store_true",
+        help="step on the forward-mode gradient without the difference check",
+    )
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS / "tune_vs_grid")
     args = ap.parse_args()
     if min(args.grains, args.train, args.held_out, args.grid, args.iterations) < 1:
         ap.error("--grains, --train, --held-out, --grid and --iterations must be >= 1")
+    if args.starts == 1 or args.starts < 0:
+        ap.error(f"--starts must be 0 or >= 2; got {args.starts}")
     t0 = time.perf_counter()
     seeds = list(range(args.train + args.held_out))
     stacked = jb.stack_members(*fill_members(  # every bed in the first one's box
@@ -89,7 +105,7 @@ def main():
     start = (0.5 * sum(BOUNDS.frequency), 0.5 * sum(BOUNDS.amplitude))
     tuned = jb.tune(
         lambda f, a: mean_on(train_b, f, a, **forward)[0], BOUNDS, start,
-        n_iter=args.iterations, mode="forward", check=True,
+        n_iter=args.iterations, mode="forward", check=not args.no_check, starts=args.starts,
         log=lambda k, s: print(f"  iteration {k}: {s.frequency:.4g} Hz {s.amplitude:.4g} m "
                                f"J={s.value:.5g} ({s.source}, check {s.agreement:.3g})",
                                flush=True),
@@ -108,9 +124,11 @@ def main():
         grid=dict(point=(f_g, a_g), train=v_g, held_out=float(held_grid.mean()),
                   held_out_sem=sem, evaluations=len(grid), wall_s=round(grid_wall, 1)),
         tuned=dict(point=(best.frequency, best.amplitude), train=best.value,
-                   held_out=float(held_tuned.mean()), evaluations=5 * len(tuned.path),
-                   fd_steps=fd_sources, wall_s=round(tune_wall, 1)),
-        path=[dataclasses.asdict(s) for s in tuned.path], cpus=os.cpu_count(),
+                   held_out=float(held_tuned.mean()), evaluations=tuned.evaluations,
+                   fd_steps=fd_sources, wall_s=round(tune_wall, 1), starts=args.starts,
+                   checked=not args.no_check, iterations=args.iterations),
+        path=[dataclasses.asdict(s) for s in tuned.path],
+        start_points=[dataclasses.asdict(s) for s in tuned.starts], cpus=os.cpu_count(),
         jax=jax.__version__,
     )  # fmt: skip
     gap = result["tuned"]["held_out"] - result["grid"]["held_out"]

@@ -245,22 +245,49 @@ def gradient_check(value, u, grad, step: float = 0.05):
 
 @dataclasses.dataclass(frozen=True)
 class Tuned:
-    """What :func:`tune` returns: every iteration's :class:`TuneStep` (`path`) and the best
-    one seen (`best`, the lowest objective)."""
+    """What :func:`tune` returns: every iteration's :class:`TuneStep` (`path`), the points of
+    its global start (`starts`: values only, ``grad_norm`` NaN and ``source == "start"``;
+    empty without one), the best point seen among both (`best`, the lowest objective) and
+    the objective `evaluations` they cost."""
 
     path: tuple[TuneStep, ...]
+    starts: tuple[TuneStep, ...] = ()
+    checked: bool = False
 
     @property
     def best(self) -> TuneStep:
-        return min(self.path, key=lambda s: s.value)
+        return min(self.starts + self.path, key=lambda s: s.value)
+
+    @property
+    def evaluations(self) -> int:
+        """Objective evaluations: one per start point, one per iteration (its value and
+        gradient), four more per checked iteration (the check's differences)."""
+        return len(self.starts) + len(self.path) * (5 if self.checked else 1)
+
+
+def start_points(bounds: TuneBounds, n: int) -> np.ndarray:
+    """The ``n x n`` points ``(n^2, 2)`` (Hz, m) of a global start: the centres of an
+    ``n x n`` grid of cells over the feasible set in the coordinates of
+    :meth:`TuneBounds.point` (the fraction of the frequency range, and the fraction of the
+    amplitude range allowed at that frequency), so that they follow the acceleration limit
+    and keep off the bounds, where the optimiser's parameters are infinite."""
+    frac = (np.arange(n) + 0.5) / n
+    f_lo, f_hi = bounds.frequency
+    points = []
+    for s in frac:
+        nu = f_lo + (f_hi - f_lo) * s
+        top = float(bounds.amplitude_limit(nu))
+        points += [(nu, bounds.amplitude[0] + (top - bounds.amplitude[0]) * r) for r in frac]
+    return np.array(points)
 
 
 def tune(
     objective: Callable,
     bounds: TuneBounds,
-    start: tuple[float, float],
+    start: tuple[float, float] | None,
     *,
     n_iter: int = 20,
+    starts: int = 0,
     optimizer: optax.GradientTransformation | None = None,
     log: Callable[[int, TuneStep], None] | None = None,
     check: bool = False,
@@ -287,21 +314,44 @@ def tune(
     (``compaction_objective(..., adjoint=diffrax.ForwardMode())``). Both give the same
     gradient to round-off.
 
-    Raises ``ValueError`` for a start outside the bounds, an unknown `mode` or a non-finite
-    value or gradient (the horizon is then too long for a meaningful gradient)."""
+    **Global start.** With `starts` ``= n >= 2``, the objective is first evaluated (values
+    only) at the ``n x n`` points of :func:`start_points`, cell centres spread over the
+    whole feasible set, and the iterations start from the best of them and `start` (which
+    may then be None). A horizon past a vibration period makes the objective rugged and its
+    gradient a local guide at best: the start decides which basin the iterations refine.
+
+    Raises ``ValueError`` for a start outside the bounds, an unknown `mode`, a `starts` that
+    is neither 0 nor an integer >= 2, or a non-finite value or gradient (the horizon is then
+    too long for a meaningful gradient)."""
     if not (isinstance(n_iter, int) and n_iter >= 1):
         raise ValueError(f"tune: n_iter must be an integer >= 1; got {n_iter!r}")
     if mode not in TUNE_MODES:
         raise ValueError(f"tune: mode must be 'reverse' or 'forward'; got {mode!r}")
-    f0, a0 = (float(x) for x in start)
-    if not (bounds.frequency[0] <= f0 <= bounds.frequency[1]):
-        raise ValueError(f"tune: the start frequency {f0:g} Hz is outside {bounds.frequency}")
-    top = float(bounds.amplitude_limit(f0))
-    if not (bounds.amplitude[0] <= a0 <= top):
-        raise ValueError(
-            f"tune: the start amplitude {a0:g} m is outside [{bounds.amplitude[0]:g}, {top:g}] "
-            "m (the bounds and the peak acceleration limit at the start frequency)"
-        )
+    if isinstance(starts, bool) or not isinstance(starts, int) or starts == 1 or starts < 0:
+        raise ValueError(f"tune: starts must be 0 (no global start) or an integer >= 2; got "
+                         f"{starts!r}")  # fmt: skip
+    if start is None and starts == 0:
+        raise ValueError("tune: give a start (frequency, amplitude) or a global start (starts)")
+    given = start is not None
+    if given:  # checked before any work
+        f0, a0 = (float(x) for x in start)
+        if not (bounds.frequency[0] <= f0 <= bounds.frequency[1]):
+            raise ValueError(f"tune: the start frequency {f0:g} Hz is outside {bounds.frequency}")
+        top = float(bounds.amplitude_limit(f0))
+        if not (bounds.amplitude[0] <= a0 <= top):
+            raise ValueError(
+                f"tune: the start amplitude {a0:g} m is outside [{bounds.amplitude[0]:g}, "
+                f"{top:g}] m (the bounds and the peak acceleration limit at the start frequency)"
+            )
+    sampled = _global_start(objective, bounds, starts)
+    if sampled:  # a given start is one more candidate
+        if given:
+            value0 = float(objective(f0, a0))
+            sampled.append(
+                TuneStep(f0, a0, float(peak_acceleration(f0, a0)), value0, math.nan, "start")
+            )
+        best = min(sampled, key=lambda s: s.value)
+        f0, a0 = best.frequency, best.amplitude
     opt = optax.adam(0.3) if optimizer is None else optimizer
     u = jnp.asarray(bounds.unbounded(f0, a0))
     state = opt.init(u)
@@ -336,4 +386,17 @@ def tune(
             log(k, step)
         updates, state = opt.update(g, state, u)
         u = optax.apply_updates(u, updates)
-    return Tuned(tuple(path))
+    return Tuned(tuple(path), tuple(sampled), check)
+
+
+def _global_start(objective, bounds: TuneBounds, n: int) -> list[TuneStep]:
+    """The objective at the ``n x n`` :func:`start_points` (none for ``n = 0``)."""
+    out = []
+    for nu, amp in start_points(bounds, n) if n else ():
+        value = float(objective(float(nu), float(amp)))
+        if not math.isfinite(value):
+            raise ValueError(f"tune: the objective at the start point ({nu:g} Hz, {amp:g} m) is "
+                             f"not finite ({value}); shorten the horizon")  # fmt: skip
+        out.append(TuneStep(float(nu), float(amp), float(peak_acceleration(nu, amp)), value,
+                            math.nan, "start"))  # fmt: skip
+    return out

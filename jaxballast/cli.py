@@ -286,8 +286,12 @@ def run_tune(args: argparse.Namespace) -> int:
         except ValueError as err:
             return _refuse(str(err), "tune", code=1)
     path = [dataclasses.asdict(s) for s in tuned.path]
+    for s in tuned.starts:
+        print(f"start point: frequency={s.frequency:.4g} Hz amplitude={s.amplitude:.4g} m "
+              f"objective={s.value:.6g} m")  # fmt: skip
     doc = {"scene": sf.source, "path": path, "best": dataclasses.asdict(tuned.best),
-           "version": _package_version()}  # fmt: skip
+           "starts": [dataclasses.asdict(s) for s in tuned.starts],
+           "evaluations": tuned.evaluations, "version": _package_version()}  # fmt: skip
     print(f"best: frequency={tuned.best.frequency:.4g} Hz amplitude={tuned.best.amplitude:.4g} m "
           f"objective={tuned.best.value:.6g} m")  # fmt: skip
 

@@ -73,6 +73,7 @@ bad value is an error naming its key and the allowed range.
     # max_peak_acceleration = 3.0     # Gamma = A (2 pi f)^2 / g
     # duration = 0.3                  # s of vibration per evaluation
     # iterations = 8
+    # starts = 3                      # a global start: 3 x 3 points first, the best one kept
 
     [output]
     n_saves = 50
@@ -194,7 +195,9 @@ class TuneSpec:
     (``"reverse"``, the checkpointed adjoint, or ``"forward"``) (:func:`jaxballast.tune`).
     `seeds` (distinct integers; None: the bed's own seed only): the objective is then the
     mean over one bed filled per seed (:func:`jaxballast.ensemble_objective`, one vmapped
-    program), which a single bed's chaotic objective needs to become smooth."""
+    program), which a single bed's chaotic objective needs to become smooth. `starts`
+    (0, or an integer >= 2): a global start of ``starts x starts`` points over the feasible
+    set, the iterations starting from the best (:func:`jaxballast.tune`)."""
 
     bounds: TuneBounds
     start: tuple[float, float] | None = None
@@ -208,11 +211,12 @@ class TuneSpec:
     check_step: float = 0.05
     mode: str = "reverse"
     seeds: tuple[int, ...] | None = None
+    starts: int = 0
 
 
 _TUNE = {"frequency", "amplitude", "max_peak_acceleration", "start", "duration", "ramp",
          "iterations", "learning_rate", "window", "n_saves", "check", "check_step",
-         "mode", "seeds"}  # fmt: skip
+         "mode", "seeds", "starts"}  # fmt: skip
 
 
 def _tune_spec(table, where: str) -> TuneSpec:
@@ -262,10 +266,17 @@ def _tune_spec(table, where: str) -> TuneSpec:
                 f"{where}: [tune] seeds must be a list of distinct integers >= 0; got {seeds!r}"
             )
         seeds = tuple(seeds)
+    starts = table.get("starts", 0)
+    if isinstance(starts, bool) or not isinstance(starts, int) or starts == 1 or starts < 0:
+        raise SceneFileError(
+            f"{where}: [tune] starts must be 0 (no global start) or an integer >= 2 (a starts "
+            f"x starts grid of start points); got {starts!r}"
+        )
     return TuneSpec(
         bounds, start, float(table.get("duration", 0.3)), float(ramp),
         table.get("iterations", 10), float(table.get("learning_rate", 0.3)), float(window),
         table.get("n_saves", 20), check, float(table.get("check_step", 0.05)), mode, seeds,
+        starts,
     )  # fmt: skip
 
 
@@ -768,6 +779,6 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
     tuned = _tune_vibration(
         objective, spec.bounds, start, n_iter=spec.iterations,
         optimizer=optax.adam(spec.learning_rate), log=log, check=spec.check,
-        check_step=spec.check_step, mode=spec.mode,
+        check_step=spec.check_step, mode=spec.mode, starts=spec.starts,
     )  # fmt: skip
     return filled, tuned

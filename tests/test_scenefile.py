@@ -318,6 +318,10 @@ def _toml(doc) -> str:
             lambda d: d["stage"][1].update(harmonics=[[1e-4, 0.0, 0.0]]),
             r"stage\]\] 2 \(compact\): Vibration\.harmonics must be a list of \(S_x, S_y",
         ),
+        (
+            lambda d: d.update(tune={"starts": 1}),
+            r"\[tune\] starts must be 0 \(no global start\) or an integer >= 2",
+        ),
         (lambda d: d["stage"][0].update(t_max=0), r"\[\[stage\]\] 1: t_max must be a number > 0"),
         (lambda d: d["stage"][0].update(accuracy=2.0), r"accuracy must be a number in \(0, 1\)"),
         (lambda d: d["stage"].reverse(), r"the first stage, and only the first, must be a fill"),

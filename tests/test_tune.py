@@ -8,6 +8,7 @@ import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from helpers import agrees_on_a_plateau, has_plateau
 
@@ -269,6 +270,49 @@ def test_tune_minimises_a_smooth_objective_inside_the_bounds():
     out = jb.tune(bowl, bounds, (20.0, 5e-4), n_iter=150)
     assert out.best.frequency == pytest.approx(40.0, abs=0.5)
     assert out.best.amplitude == pytest.approx(1e-3, abs=2e-5)
+
+
+def test_a_global_start_finds_the_basin_a_local_start_misses():
+    """Two basins: a shallow one beside the start (35 Hz, 0.5 mm) and a deep one at low
+    frequency and large amplitude, under the acceleration limit. From the start alone adam
+    settles in the shallow basin; a 3 x 3 global start (:func:`start_points`: cell centres
+    over the feasible set, following the limit) finds the deep one first."""
+    from jaxballast._tune import start_points
+
+    bounds = jb.TuneBounds(frequency=(20.0, 50.0), amplitude=(1e-4, 1e-3),
+                           max_peak_acceleration=3.0)  # fmt: skip
+
+    def two_basins(f, a):
+        x, y = (f - 20.0) / 30.0, (a - 1e-4) / 9e-4  # the box's fractions
+        near = -0.3 * jnp.exp(-((x - 0.55) ** 2 + (y - 0.45) ** 2) / 0.02)
+        far = -1.0 * jnp.exp(-((x - 0.1) ** 2 + (y - 0.8) ** 2) / 0.02)
+        return near + far
+
+    local = jb.tune(two_basins, bounds, (35.0, 5e-4), n_iter=60, optimizer=optax.adam(0.1))
+    assert local.best.value > -0.5 and local.starts == () and local.evaluations == 60
+    both = jb.tune(two_basins, bounds, (35.0, 5e-4), n_iter=60, optimizer=optax.adam(0.1),
+                   starts=3)  # fmt: skip
+    points = start_points(bounds, 3)
+    assert points.shape == (9, 2)
+    assert [(s.frequency, s.amplitude) for s in both.starts[:9]] == [tuple(p) for p in points]
+    assert (both.starts[9].frequency, both.starts[9].amplitude) == (35.0, 5e-4)  # the start
+    for s in both.starts:  # inside the bounds and under the limit, off the edges
+        assert 20.0 < s.frequency < 50.0 and 1e-4 < s.amplitude < float(
+            bounds.amplitude_limit(s.frequency)) and s.peak_acceleration < 3.0  # fmt: skip
+        assert s.source == "start" and math.isnan(s.grad_norm)
+    first = min(both.starts, key=lambda s: s.value)
+    assert (both.path[0].frequency, both.path[0].amplitude) == pytest.approx(
+        (first.frequency, first.amplitude), rel=1e-6)  # fmt: skip
+    assert both.best.value < -0.95 and both.evaluations == 10 + 60
+    assert both.best.frequency == pytest.approx(23.0, abs=1.0)
+    # no start at all: the best start point is the start
+    alone = jb.tune(two_basins, bounds, None, n_iter=1, starts=3)
+    assert len(alone.starts) == 9 and alone.path[0].frequency == pytest.approx(first.frequency)
+    for bad in (1, -1, True, 2.0):
+        with pytest.raises(ValueError, match="starts must be 0 .no global start. or an integer"):
+            jb.tune(two_basins, bounds, (35.0, 5e-4), starts=bad)
+    with pytest.raises(ValueError, match="give a start .frequency, amplitude. or a global start"):
+        jb.tune(two_basins, bounds, None)
 
 
 def test_a_gradient_that_does_not_predict_the_objective_is_caught_and_replaced():
