@@ -222,6 +222,28 @@ def test_releasing_a_sleeper_keeps_its_pose_and_refuses_a_bad_body():
         release_sleeper(scene, state, 2, loaded)
 
 
+def test_holding_a_driven_sleeper_keeps_it_where_it_is():
+    """A compaction after a stabiliser's drive (which has no end) zeroes the drive; the
+    sleeper is first held where it is (:func:`jaxballast.scenes.hold_bodies`), so that its
+    prescribed x does not jump back to the reference pose."""
+    from jaxballast.scenes import hold_bodies
+
+    scene, state = sleeper_scene()
+    amp = np.zeros((4, 3))
+    amp[3, 0] = 1e-3
+    driven = scene.with_motion(amplitude=amp, frequency=35.0)
+    state = dataclasses.replace(state, t=jnp.asarray(0.01))
+    before = np.asarray(jb.metrics.bodies(driven, state)[0])[-1]
+    assert abs(before[0] - 0.125) > 5e-4  # driven off its reference pose
+    held = hold_bodies(driven, state, [3])
+    np.testing.assert_allclose(np.asarray(jb.metrics.bodies(held, state)[0])[-1], before,
+                               atol=1e-15)  # fmt: skip
+    assert not np.any(np.asarray(held.motion.amplitude))
+    later = dataclasses.replace(state, t=jnp.asarray(0.02))  # and it stays there
+    np.testing.assert_allclose(np.asarray(jb.metrics.bodies(held, later)[0])[-1, 0], before[0],
+                               atol=1e-15)  # fmt: skip
+
+
 def test_a_scene_and_state_with_tools_save_and_load_bit_equal(tmp_path):
     scene, state = sleeper_scene()
     st = dataclasses.replace(

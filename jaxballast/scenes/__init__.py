@@ -4,6 +4,7 @@ from ._compact import Compaction as Compaction
 from ._compact import Vibration as Vibration
 from ._compact import bed_measure as bed_measure
 from ._compact import compact as compact
+from ._compact import hold_bodies as hold_bodies
 from ._compact import vibrated_scene as vibrated_scene
 from ._fill import FillSpec as FillSpec
 from ._fill import fill as fill
@@ -36,4 +37,5 @@ __all__ = [
     "compact", "vibrated_scene", "fill_in_lifts", "Lift",
     "bed_measure", "Sleeper", "Loading", "add_boundary", "sleeper_on_bed", "load_sleeper",
     "bed_top_over", "Tamping", "Tamped", "tamp", "tamping_scene", "release_sleeper",
+    "hold_bodies",
 ]  # fmt: skip

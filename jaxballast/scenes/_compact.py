@@ -170,6 +170,8 @@ def compact(
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"compact: {name} must be > 0; got {value!r}")
     t0 = float(state.t)
+    if scene.tools is not None:  # e.g. a stabiliser's drive, which has no end, stops here
+        scene = hold_bodies(scene, state, [int(b) for b in np.asarray(scene.tools.bodies)])
     shaken = vibrated_scene(scene, vibration, t0)
     dt = step_for(shaken, accuracy) if dt is None else dt
     mass = float(np.asarray(scene.shapes.mass[: scene.n_grains]).sum())
@@ -181,6 +183,32 @@ def compact(
     )  # fmt: skip
     before, after = measure(scene, state), measure(run.scene, run.final)
     return Compaction(run, before[0], after[0], before[1], after[1])
+
+
+def hold_bodies(scene: Scene, state: State, bodies) -> Scene:
+    """``scene`` with the boundary `bodies` held where ``state`` has them: each one's
+    reference pose moves to its pose at ``state.t``, and its vibration amplitude, path
+    offsets and harmonics are zeroed. A later stage that sets the scene's motion anew then
+    starts them from where they are, with no jump in their prescribed axes (a tool's free
+    axes follow its own state)."""
+    bodies = [int(b) for b in bodies]
+    if not bodies:
+        return scene
+    q_all = np.asarray(metrics.bodies(scene, state)[0])
+    m = scene.motion
+    pose0 = np.asarray(m.pose0).copy()
+    amplitude = np.asarray(m.amplitude).copy()
+    for b in bodies:
+        pose0[b] = q_all[scene.n_grains + b]
+        amplitude[b] = 0.0
+    rows = lambda a: None if a is None else np.asarray(a).copy()  # noqa: E731
+    path, sine, cosine = rows(m.path), rows(m.harmonic_sin), rows(m.harmonic_cos)
+    for a in (path, sine, cosine):
+        if a is not None:
+            a[bodies] = 0.0
+    motion = m.replace(pose0=pose0, amplitude=amplitude, path=path, harmonic_sin=sine,
+                       harmonic_cos=cosine)  # fmt: skip
+    return dataclasses.replace(scene, motion=motion)
 
 
 def vibrated_scene(scene: Scene, vibration: Vibration, t0: float) -> Scene:

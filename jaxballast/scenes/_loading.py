@@ -26,7 +26,7 @@ from .._simulate import simulate
 from .._state import Run, State, ToolState
 from .._timestep import DEFAULT_ACCURACY, step_for
 from .._tools import Tools
-from ._compact import bed_measure
+from ._compact import bed_measure, hold_bodies
 
 __all__ = [
     "Sleeper", "Loading", "add_boundary", "sleeper_on_bed", "load_sleeper", "bed_top_over",
@@ -238,17 +238,11 @@ def release_sleeper(scene: Scene, state: State, body: int, sleeper: Sleeper) -> 
         )
     q_all, v_all = (np.asarray(a) for a in metrics.bodies(scene, state))
     pose, vel = q_all[scene.n_grains + body], v_all[scene.n_grains + body]
-    m = scene.motion
-    pose0 = np.asarray(m.pose0).copy()
-    pose0[body] = pose
-    path = None if m.path is None else np.asarray(m.path).copy()
-    if path is not None:
-        path[body] = 0.0  # its reference pose holds the offset it had
-    zeros = np.zeros_like(np.asarray(m.amplitude))
-    released = dataclasses.replace(
-        scene, motion=m.replace(pose0=jnp.asarray(pose0), path=path, amplitude=zeros)
-    ).with_tools(None)
-    if m.harmonic_sin is not None:
+    held = hold_bodies(scene, state, [body])
+    zeros = np.zeros_like(np.asarray(held.motion.amplitude))
+    released = dataclasses.replace(held, motion=held.motion.replace(amplitude=zeros))
+    released = released.with_tools(None)
+    if released.motion.harmonic_sin is not None:
         released = released.with_harmonics(None, None)
     tools = Tools(
         [body], free=sleeper.free, mass=sleeper.mass, force=[0.0, -sleeper.preload, 0.0],
