@@ -2,6 +2,7 @@
 
     python experiments/tune_vs_grid.py [--grains 12] [--train 4] [--held-out 4]
         [--horizon 0.05] [--grid 5] [--iterations 8] [--starts 0] [--no-check]
+        [--rest 0] [--ramp 0]
         [--out experiments/results/tune_vs_grid]
 
 Beds of ``--grains`` grains (seeds 0 .. train-1 to tune on, the next ``--held-out`` seeds to
@@ -67,6 +68,11 @@ def main():
         help="a global start of STARTS x STARTS points first (0: none)",
     )
     ap.add_argument(
+        "--rest", type=float, default=0.0,
+        help="s of rest after the vibration, inside the objective's horizon",
+    )  # fmt: skip
+    ap.add_argument("--ramp", type=float, default=0.0, help="s of the vibration's ramps")
+    ap.add_argument(
         "--no-check",
         action="store_true",
         help="step on the forward-mode gradient without the difference check",
@@ -85,7 +91,7 @@ def main():
     take = lambda idx: jax.tree_util.tree_map(lambda a: a[np.asarray(idx)], stacked)  # noqa: E731
     train_b, held_b = take(range(args.train)), take(range(args.train, len(seeds)))
     print(f"{len(seeds)} beds settled in {time.perf_counter() - t0:.0f} s", flush=True)
-    kw = dict(duration=args.horizon, dt=DT, n_saves=20)
+    kw = dict(duration=args.horizon, dt=DT, n_saves=20, rest=args.rest, ramp=args.ramp)
     forward = dict(kw, adjoint=diffrax.ForwardMode())
 
     def mean_on(batch, f, a, **extra):
@@ -119,8 +125,8 @@ def main():
     fd_sources = sum(s.source == "fd" for s in tuned.path)
     result = dict(
         grains=args.grains, train_seeds=seeds[: args.train], held_out_seeds=seeds[args.train :],
-        horizon_s=args.horizon, bounds=dict(frequency=BOUNDS.frequency,
-                                            amplitude=BOUNDS.amplitude, max_gamma=3.0),
+        horizon_s=args.horizon, rest_s=args.rest, ramp_s=args.ramp,
+        bounds=dict(frequency=BOUNDS.frequency, amplitude=BOUNDS.amplitude, max_gamma=3.0),
         grid=dict(point=(f_g, a_g), train=v_g, held_out=float(held_grid.mean()),
                   held_out_sem=sem, evaluations=len(grid), wall_s=round(grid_wall, 1)),
         tuned=dict(point=(best.frequency, best.amplitude), train=best.value,

@@ -130,12 +130,16 @@ def compaction_objective(
     adjoint=None,
     solver=None,
     phase=0.0,
+    rest: float = 0.0,
 ):
     """``J`` (m, module docstring) for a vibration of ``frequency`` (Hz), ``amplitude`` (m)
     and ``phase`` (rad: ``A sin(2 pi f (t - t0) + phase)``) of the boundary bodies `bodies`
     along `direction` (a unit vector ``(x, y)``), from ``state`` for `duration` s at step
-    `dt`, `ramp` s up and down, averaged over the saves in the last `window` (a fraction in
-    (0, 1]) of `n_saves`. The frequency, amplitude, phase and direction may be traced (a
+    `dt`, `ramp` s up and down, then `rest` s (>= 0) with the boundaries still, averaged over
+    the saves in the last `window` (a fraction in (0, 1]) of `n_saves` over the whole run.
+    With a rest the window can lie after the vibration: the centre of gravity of a bed
+    come back to rest, not of one riding its base at whatever phase the vibration ends.
+    The frequency, amplitude, phase and direction may be traced (a
     traced direction is normalised; a concrete one must be a unit vector): the objective
     is differentiable in each.
     Differentiable with ``jax.grad`` (checkpointed adjoint) and ``jax.jvp`` (pass
@@ -146,6 +150,8 @@ def compaction_objective(
         raise ValueError(f"compaction_objective: window must be in (0, 1]; got {window!r}")
     if not (isinstance(n_saves, int) and n_saves >= 1):
         raise ValueError(f"compaction_objective: n_saves must be an integer >= 1; got {n_saves!r}")
+    if not (isinstance(rest, (int, float)) and math.isfinite(rest) and rest >= 0):
+        raise ValueError(f"compaction_objective: rest must be a number >= 0 (s); got {rest!r}")
     if is_traced(direction):
         d = jnp.asarray(direction)
         if d.shape != (2,):
@@ -168,7 +174,7 @@ def compaction_objective(
     shaken = scene.with_motion(
         amplitude=amp, frequency=freq, phase=phases, t_start=t0, t_end=t0 + duration, ramp=ramp
     )
-    sol = solve(shaken, state, duration, dt, n_saves=n_saves, adjoint=adjoint, solver=solver)
+    sol = solve(shaken, state, duration + rest, dt, n_saves=n_saves, adjoint=adjoint, solver=solver)
     mass = scene.shapes.mass[: scene.n_grains]
     cog = jnp.sum(mass * sol.q[:, :, 1], axis=1) / jnp.sum(mass)  # (n_saves,) m
     k = max(1, int(round(window * n_saves)))

@@ -74,6 +74,7 @@ bad value is an error naming its key and the allowed range.
     # duration = 0.3                  # s of vibration per evaluation
     # iterations = 8
     # starts = 3                      # a global start: 3 x 3 points first, the best one kept
+    # rest = 0.05                     # s after the vibration: the window measures the bed at rest
 
     [output]
     n_saves = 50
@@ -197,7 +198,9 @@ class TuneSpec:
     mean over one bed filled per seed (:func:`jaxballast.ensemble_objective`, one vmapped
     program), which a single bed's chaotic objective needs to become smooth. `starts`
     (0, or an integer >= 2): a global start of ``starts x starts`` points over the feasible
-    set, the iterations starting from the best (:func:`jaxballast.tune`)."""
+    set, the iterations starting from the best (:func:`jaxballast.tune`). `rest` (s, >= 0):
+    the objective's horizon goes on that long after the vibration, so that its window can
+    measure the bed come back to rest (:func:`jaxballast.compaction_objective`)."""
 
     bounds: TuneBounds
     start: tuple[float, float] | None = None
@@ -212,11 +215,12 @@ class TuneSpec:
     mode: str = "reverse"
     seeds: tuple[int, ...] | None = None
     starts: int = 0
+    rest: float = 0.0
 
 
 _TUNE = {"frequency", "amplitude", "max_peak_acceleration", "start", "duration", "ramp",
          "iterations", "learning_rate", "window", "n_saves", "check", "check_step",
-         "mode", "seeds", "starts"}  # fmt: skip
+         "mode", "seeds", "starts", "rest"}  # fmt: skip
 
 
 def _tune_spec(table, where: str) -> TuneSpec:
@@ -272,11 +276,15 @@ def _tune_spec(table, where: str) -> TuneSpec:
             f"{where}: [tune] starts must be 0 (no global start) or an integer >= 2 (a starts "
             f"x starts grid of start points); got {starts!r}"
         )
+    rest = table.get("rest", 0.0)
+    ok = isinstance(rest, (int, float)) and not isinstance(rest, bool) and math.isfinite(rest)
+    if not (ok and rest >= 0):
+        raise SceneFileError(f"{where}: [tune] rest must be a number >= 0 (s); got {rest!r}")
     return TuneSpec(
         bounds, start, float(table.get("duration", 0.3)), float(ramp),
         table.get("iterations", 10), float(table.get("learning_rate", 0.3)), float(window),
         table.get("n_saves", 20), check, float(table.get("check_step", 0.05)), mode, seeds,
-        starts,
+        starts, float(rest),
     )  # fmt: skip
 
 
@@ -762,7 +770,7 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
     dt = min(step_for(sc, accuracy) for sc, _ in beds)  # one step for every member
     kwargs = dict(
         duration=spec.duration, dt=dt, bodies=bodies, direction=direction, ramp=spec.ramp,
-        window=spec.window, n_saves=spec.n_saves,
+        window=spec.window, n_saves=spec.n_saves, rest=spec.rest,
         adjoint=diffrax.ForwardMode() if spec.mode == "forward" else None,
     )  # fmt: skip
     if spec.seeds is None:

@@ -70,6 +70,10 @@ def test_values_reach_the_typed_objects():
     v = comp.vibration
     assert v.bodies == (0,) and v.amplitude == (0.0, 0.0005) and v.ramp == 0.02
     assert comp.rest == 0.3
+    doc = _doc(TINY)
+    doc["tune"] = {"starts": 3, "rest": 0.05}
+    spec = scenefile.parse(doc).tune
+    assert spec.starts == 3 and spec.rest == 0.05 and spec.mode == "reverse"
 
 
 def _doc(text):
@@ -318,6 +322,7 @@ def _toml(doc) -> str:
             lambda d: d["stage"][1].update(harmonics=[[1e-4, 0.0, 0.0]]),
             r"stage\]\] 2 \(compact\): Vibration\.harmonics must be a list of \(S_x, S_y",
         ),
+        (lambda d: d.update(tune={"rest": -0.1}), r"\[tune\] rest must be a number >= 0 \(s\)"),
         (
             lambda d: d.update(tune={"starts": 1}),
             r"\[tune\] starts must be 0 \(no global start\) or an integer >= 2",

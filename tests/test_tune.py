@@ -212,6 +212,16 @@ def test_the_objective_is_the_change_of_the_centre_of_gravity_height(bed):
              for t, q, v in zip(sol.ts, sol.q, sol.v, strict=True)]  # fmt: skip
     tail = saved[-2:]  # window 0.25 of 10 saves: 2 (rounded)
     assert float(value) == pytest.approx(float(np.mean(tail)) - start, abs=1e-15)
+    # with a rest after the vibration the saves span both, and the window lies in the rest
+    rested, sol = jb.compaction_objective(
+        scene, state, 35.0, 5e-4, duration=DURATION, dt=DT, n_saves=10, rest=0.5 * DURATION
+    )
+    assert float(sol.ts[-1]) == pytest.approx(float(state.t) + 1.5 * DURATION, abs=1e-12)
+    tail = [float(jb.metrics.cog_height(scene, jb.State(t, q, v, None)))
+            for t, q, v in zip(sol.ts[-2:], sol.q[-2:], sol.v[-2:], strict=True)]  # fmt: skip
+    assert float(rested) == pytest.approx(float(np.mean(tail)) - start, abs=1e-15)
+    with pytest.raises(ValueError, match=r"rest must be a number >= 0 \(s\); got -1"):
+        jb.compaction_objective(scene, state, 35.0, 5e-4, duration=DURATION, dt=DT, rest=-1)
 
 
 def test_tune_keeps_every_iterate_within_the_bounds_and_the_acceleration_limit(bed):
