@@ -2,11 +2,11 @@
 
     python experiments/tune_vs_grid.py [--grains 12] [--train 4] [--held-out 4]
         [--horizon 0.05] [--grid 5] [--iterations 8] [--starts 0] [--no-check]
-        [--rest 0] [--ramp 0]
+        [--rest 0] [--ramp 0] [--first-seed 0]
         [--out experiments/results/tune_vs_grid]
 
-Beds of ``--grains`` grains (seeds 0 .. train-1 to tune on, the next ``--held-out`` seeds to
-judge on) are poured into one box and settled. The objective is
+Beds of ``--grains`` grains (seeds ``--first-seed`` on: the first ``--train`` to tune on,
+the next ``--held-out`` to judge on) are poured into one box and settled. The objective is
 :func:`jaxballast.ensemble_objective` over the training beds: the mean change of the
 centre-of-gravity height (m) after ``--horizon`` s of vertical base vibration (lower is
 more compaction), within frequency 20-50 Hz, amplitude 0.1-1 mm and peak acceleration
@@ -56,6 +56,7 @@ DT = 5e-5  # s
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grains", type=int, default=12)
+    ap.add_argument("--first-seed", type=int, default=0, help="the first bed's seed")
     ap.add_argument("--train", type=int, default=4)
     ap.add_argument("--held-out", type=int, default=4)
     ap.add_argument("--horizon", type=float, default=0.05)
@@ -84,7 +85,9 @@ def main():
     if args.starts == 1 or args.starts < 0:
         ap.error(f"--starts must be 0 or >= 2; got {args.starts}")
     t0 = time.perf_counter()
-    seeds = list(range(args.train + args.held_out))
+    if args.first_seed < 0:
+        ap.error(f"--first-seed must be >= 0; got {args.first_seed}")
+    seeds = list(range(args.first_seed, args.first_seed + args.train + args.held_out))
     stacked = jb.stack_members(*fill_members(  # every bed in the first one's box
         FillSpec(n_grains=args.grains), seeds, jb.Params(), t_max=2.0, accuracy="stable"
     ))  # fmt: skip
