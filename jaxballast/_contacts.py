@@ -11,6 +11,9 @@ pair key ``i * n_grains + j`` (both lists are sorted), and new pairs start at 0.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -32,7 +35,31 @@ from ._scene import Scene
 __all__ = [
     "Flags", "ContactState", "init_contacts", "detect", "evaluate", "commit", "update_contacts",
     "refresh_pairs", "all_pairs", "resize_contacts", "overflowed", "with_new_boundaries",
+    "MEMBERS", "members_axis",
 ]  # fmt: skip
+
+MEMBERS = "jaxballast_members"  # the axis name of an ensemble's jax.vmap over its members
+_MEMBERS_AXIS: contextvars.ContextVar[str | None] = contextvars.ContextVar(
+    "jaxballast_members_axis", default=None
+)
+
+
+@contextlib.contextmanager
+def members_axis(name: str = MEMBERS):
+    """While tracing a ``jax.vmap(..., axis_name=name)`` over the members of an ensemble:
+    the neighbour-list rebuild (:func:`refresh_pairs`) is decided batch-wide. Under vmap a
+    ``lax.cond`` on one member's predicate becomes a select that computes the rebuild for
+    every member at every step; with the axis known, the rebuild is computed only at the
+    steps where some member needs it, and each member still takes it only when it needs it
+    itself (so every member's run is the run it has on its own). Not for a run that is
+    differentiated: a checkpointed adjoint replays the step outside the vmap, where the
+    axis is unbound (:func:`jaxballast.ensemble` is not differentiable; the ensemble
+    objective does without)."""
+    token = _MEMBERS_AXIS.set(name)
+    try:
+        yield
+    finally:
+        _MEMBERS_AXIS.reset(token)
 
 
 class Flags(eqx.Module):
@@ -148,7 +175,16 @@ def refresh_pairs(scene: Scene, q: Float[Array, "grains 3"], cs: ContactState) -
         flags = eqx.tree_at(lambda f: f.rebuilds, flags, flags.rebuilds + 1)
         return ContactState(new, q, xi, edge, flags)
 
-    return jax.lax.cond(need, rebuild, lambda cs: cs, cs)
+    axis = _MEMBERS_AXIS.get()
+    if axis is None:
+        return jax.lax.cond(need, rebuild, lambda cs: cs, cs)
+    anyone = jax.lax.psum(need.astype(jnp.int32), axis) > 0  # the same for every member
+
+    def where_needed(cs):
+        new = rebuild(cs)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(need, a, b), new, cs)
+
+    return jax.lax.cond(anyone, where_needed, lambda cs: cs, cs)
 
 
 def all_pairs(scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState):

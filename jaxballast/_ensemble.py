@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._config import Capacity
+from ._contacts import MEMBERS, members_axis
 from ._geometry import Shapes
 from ._scene import Scene
 from ._simulate import initial_state, max_steps_for, solve, stable_step
@@ -150,7 +151,8 @@ def _run_all(scene_b, state_b, duration, dt, n_saves, series, settle, max_steps,
         return solve(sc, st, duration, dt, n_saves=n_saves, series=series, settle=settle,
                      max_steps=max_steps, bed_columns=columns)  # fmt: skip
 
-    return jax.vmap(run)(scene_b, state_b)
+    with members_axis():  # neighbour-list rebuilds decided batch-wide
+        return jax.vmap(run, axis_name=MEMBERS)(scene_b, state_b)
 
 
 def _batched(scene_b, state_b, duration, dt, n_saves, series, settle, columns) -> Solution:

@@ -192,6 +192,7 @@ def ensemble_objective(scene_b: Scene, state_b: State, frequency, amplitude, **k
     def one(sc, st):
         return compaction_objective(sc, st, frequency, amplitude, **kwargs)[0]
 
+    # (not members_axis: the checkpointed adjoint replays the step outside the vmap's axis)
     values = jax.vmap(one)(scene_b, state_b)
     return jnp.mean(values), values
 

@@ -85,3 +85,34 @@ def test_gravity_is_applied_once_and_reactions_balance_the_loads():
     load, _, reactions, _, _ = fresh_loads(off, state.t, state.q, state.v, state.contacts, h)
     total = jnp.sum(load[:, :2], 0) + jnp.sum(reactions[:, :2], 0)  # Newton's third law
     np.testing.assert_allclose(np.asarray(total), 0.0, atol=1e-9 * float(jnp.abs(load).max()))
+
+
+def test_an_ensembles_rebuild_is_decided_batch_wide_and_taken_only_where_needed():
+    """Under :func:`members_axis` a vmap of :func:`refresh_pairs` over two members, one of
+    which has moved past its skin, stays a ``cond`` on the batch-wide need (no select of
+    both branches), and each member's contact state is the one it gets on its own."""
+    import jax
+
+    from jaxballast._contacts import MEMBERS, members_axis, refresh_pairs
+
+    scene, state = _stack()
+    cs = state.contacts
+    still = jnp.asarray(state.q)
+    moved = still.at[1, 0].add(scene.capacity.skin)  # past half the skin: a rebuild
+    qs = jnp.stack([still, moved])
+    stack = lambda *a: jnp.stack(a)  # noqa: E731
+    css = jax.tree_util.tree_map(stack, cs, cs)
+
+    def batched(qs, css):
+        with members_axis():
+            return jax.vmap(lambda q, c: refresh_pairs(scene, q, c), axis_name=MEMBERS)(qs, css)
+
+    jaxpr = str(jax.make_jaxpr(batched)(qs, css))
+    assert "psum" in jaxpr and "cond[" in jaxpr
+    out = batched(qs, css)
+    for i, q in enumerate((still, moved)):
+        alone = refresh_pairs(scene, q, cs)
+        for a, b in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(out),
+                        strict=True):  # fmt: skip
+            np.testing.assert_array_equal(np.asarray(b)[i], np.asarray(a))
+    assert [int(r) for r in out.flags.rebuilds] == [0, 1]
