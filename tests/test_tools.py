@@ -244,6 +244,30 @@ def test_holding_a_driven_sleeper_keeps_it_where_it_is():
                                atol=1e-15)  # fmt: skip
 
 
+def test_a_stabiliser_placed_after_a_compaction_is_driven_from_its_placing_on():
+    """A compaction leaves the scene's vibration window in the past; a stabiliser placed
+    after it (:func:`jaxballast.scenes.sleeper_on_bed`) is driven from its own start, with
+    no end, and the compaction's vibration does not come back."""
+    from jaxballast.scenes import Sleeper, sleeper_on_bed
+
+    grain = np.array([[0, 0], [SIDE, 0], [SIDE, SIDE], [0, SIDE]]) + [0.1, 0.0005]
+    scene, q = jb.make_scene([grain], jb.box_polygons(0.25, 0.3))
+    amp = np.zeros((3, 3))
+    amp[0, 1] = 5e-4  # the base shook from 0 to 0.1 s
+    shaken = scene.with_motion(amplitude=amp, frequency=35.0, t_start=0.0, t_end=0.1)
+    state = dataclasses.replace(jb.initial_state(scene, q), t=jnp.asarray(0.5))
+    stabiliser = Sleeper(width=0.1, height=0.04, mass=50.0, preload=100.0, x=0.125,
+                         drive_amplitude=1e-3, drive_frequency=30.0)  # fmt: skip
+    placed, state, body = sleeper_on_bed(shaken, state, stabiliser)
+    m = placed.motion
+    assert float(m.t_start) == 0.5 and math.isinf(float(m.t_end))
+    np.testing.assert_array_equal(np.asarray(m.amplitude)[:3], 0.0)  # the base stays still
+    assert float(m.amplitude[body, 0]) == 1e-3 and float(m.frequency[body]) == 30.0
+    t = jnp.asarray(0.5 + 0.25 / 30.0)  # a quarter period on: the drive at its peak
+    x = np.asarray(jb.metrics.bodies(placed, dataclasses.replace(state, t=t))[0])[-1, 0]
+    assert x - float(m.pose0[body, 0]) == pytest.approx(1e-3, rel=1e-9)
+
+
 def test_a_scene_and_state_with_tools_save_and_load_bit_equal(tmp_path):
     scene, state = sleeper_scene()
     st = dataclasses.replace(

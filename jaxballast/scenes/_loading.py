@@ -178,18 +178,26 @@ def sleeper_on_bed(
     bottom = top + gap
     rect = _rectangle(x - 0.5 * sleeper.width, bottom, sleeper.width, sleeper.height)
     scene, state, body = add_boundary(scene, state, rect)
+    return _loaded(scene, body, sleeper, float(state.t)), state, body
+
+
+def _loaded(scene: Scene, body: int, sleeper: Sleeper, t: float) -> Scene:
+    """``scene`` with the boundary `body` the tool of `sleeper` from time `t` (s): its axes,
+    mass, preload and cyclic load, and its horizontal drive, if any (from `t` on, with no
+    end; every other vibration then stops)."""
     tools = Tools(
         [body], free=sleeper.free, mass=sleeper.mass, force=[0.0, -sleeper.preload, 0.0],
-        cyclic=[0.0, -sleeper.cyclic, 0.0], frequency=sleeper.frequency,
-        t_start=float(state.t),
+        cyclic=[0.0, -sleeper.cyclic, 0.0], frequency=sleeper.frequency, t_start=t,
     )  # fmt: skip
     scene = scene.with_tools(tools)
-    if sleeper.drive_amplitude > 0:
-        amp = np.asarray(scene.motion.amplitude).copy()
-        freq = np.asarray(scene.motion.frequency).copy()
-        amp[body, 0], freq[body] = sleeper.drive_amplitude, sleeper.drive_frequency
-        scene = scene.with_motion(amplitude=amp, frequency=freq, t_start=float(state.t))
-    return scene, state, body
+    if sleeper.drive_amplitude <= 0:
+        return scene
+    amp = np.zeros_like(np.asarray(scene.motion.amplitude))
+    freq = np.asarray(scene.motion.frequency).copy()
+    amp[body, 0], freq[body] = sleeper.drive_amplitude, sleeper.drive_frequency
+    return scene.with_motion(
+        amplitude=amp, frequency=freq, phase=0.0, t_start=t, t_end=math.inf, ramp=0.0
+    )
 
 
 def bed_top_over(scene: Scene, state: State, a: float, b: float) -> float | None:
@@ -244,21 +252,8 @@ def release_sleeper(scene: Scene, state: State, body: int, sleeper: Sleeper) -> 
     released = released.with_tools(None)
     if released.motion.harmonic_sin is not None:
         released = released.with_harmonics(None, None)
-    tools = Tools(
-        [body], free=sleeper.free, mass=sleeper.mass, force=[0.0, -sleeper.preload, 0.0],
-        cyclic=[0.0, -sleeper.cyclic, 0.0], frequency=sleeper.frequency,
-        t_start=float(state.t),
-    )  # fmt: skip
-    released = released.with_tools(tools)
-    if sleeper.drive_amplitude > 0:
-        amp = zeros.copy()
-        freq = np.asarray(released.motion.frequency).copy()
-        amp[body, 0], freq[body] = sleeper.drive_amplitude, sleeper.drive_frequency
-        released = released.with_motion(
-            amplitude=amp, frequency=freq, phase=0.0, t_start=float(state.t), t_end=math.inf,
-            ramp=0.0,
-        )  # fmt: skip
-    free = np.asarray(tools.free[0], bool)
+    released = _loaded(released, body, sleeper, float(state.t))
+    free = np.asarray(released.tools.free[0], bool)
     dtype = state.q.dtype
     start = ToolState(
         jnp.asarray(pose[None], dtype), jnp.asarray(np.where(free, vel, 0.0)[None], dtype)
