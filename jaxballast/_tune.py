@@ -93,10 +93,16 @@ class TuneBounds:
 
     def point(self, u):
         """The feasible ``(frequency, amplitude)`` of unbounded parameters ``u`` ``(2,)``."""
+        return self.at_fractions(jax.nn.sigmoid(u[0]), jax.nn.sigmoid(u[1]))
+
+    def at_fractions(self, s, r):
+        """The feasible ``(frequency, amplitude)`` at the fraction `s` of the frequency range
+        and the fraction `r` of the amplitude range allowed at that frequency (each in
+        [0, 1]; numbers or arrays)."""
         f_lo, f_hi = self.frequency
         a_lo = self.amplitude[0]
-        nu = f_lo + (f_hi - f_lo) * jax.nn.sigmoid(u[0])
-        return nu, a_lo + (self.amplitude_limit(nu) - a_lo) * jax.nn.sigmoid(u[1])
+        nu = f_lo + (f_hi - f_lo) * s
+        return nu, a_lo + (self.amplitude_limit(nu) - a_lo) * r
 
     def unbounded(self, frequency: float, amplitude: float) -> np.ndarray:
         """The ``u`` of a feasible point (the inverse of :meth:`point`)."""
@@ -272,6 +278,12 @@ class Tuned:
         return len(self.starts) + len(self.path) * (5 if self.checked else 1)
 
 
+def valid_starts(n) -> bool:
+    """Whether `n` is a `starts` :func:`tune` takes: 0 (no global start) or an integer
+    >= 2."""
+    return isinstance(n, int) and not isinstance(n, bool) and (n == 0 or n >= 2)
+
+
 def start_points(bounds: TuneBounds, n: int) -> np.ndarray:
     """The ``n x n`` points ``(n^2, 2)`` (Hz, m) of a global start: the centres of an
     ``n x n`` grid of cells over the feasible set in the coordinates of
@@ -279,13 +291,8 @@ def start_points(bounds: TuneBounds, n: int) -> np.ndarray:
     amplitude range allowed at that frequency), so that they follow the acceleration limit
     and keep off the bounds, where the optimiser's parameters are infinite."""
     frac = (np.arange(n) + 0.5) / n
-    f_lo, f_hi = bounds.frequency
-    points = []
-    for s in frac:
-        nu = f_lo + (f_hi - f_lo) * s
-        top = float(bounds.amplitude_limit(nu))
-        points += [(nu, bounds.amplitude[0] + (top - bounds.amplitude[0]) * r) for r in frac]
-    return np.array(points)
+    s, r = (a.reshape(-1) for a in np.meshgrid(frac, frac, indexing="ij"))
+    return np.stack([np.asarray(x, float) for x in bounds.at_fractions(s, r)], axis=1)
 
 
 def tune(
@@ -334,7 +341,7 @@ def tune(
         raise ValueError(f"tune: n_iter must be an integer >= 1; got {n_iter!r}")
     if mode not in TUNE_MODES:
         raise ValueError(f"tune: mode must be 'reverse' or 'forward'; got {mode!r}")
-    if isinstance(starts, bool) or not isinstance(starts, int) or starts == 1 or starts < 0:
+    if not valid_starts(starts):
         raise ValueError(f"tune: starts must be 0 (no global start) or an integer >= 2; got "
                          f"{starts!r}")  # fmt: skip
     if start is None and starts == 0:

@@ -105,7 +105,14 @@ from ._config import Params
 from ._ensemble import stack_members
 from ._grading import Grading
 from ._timestep import DEFAULT_ACCURACY, check_accuracy, step_for
-from ._tune import TUNE_MODES, TuneBounds, Tuned, compaction_objective, ensemble_objective
+from ._tune import (
+    TUNE_MODES,
+    TuneBounds,
+    Tuned,
+    compaction_objective,
+    ensemble_objective,
+    valid_starts,
+)
 from ._tune import tune as _tune_vibration
 from .scenes import (
     FillSpec,
@@ -271,7 +278,7 @@ def _tune_spec(table, where: str) -> TuneSpec:
             )
         seeds = tuple(seeds)
     starts = table.get("starts", 0)
-    if isinstance(starts, bool) or not isinstance(starts, int) or starts == 1 or starts < 0:
+    if not valid_starts(starts):
         raise SceneFileError(
             f"{where}: [tune] starts must be 0 (no global start) or an integer >= 2 (a starts "
             f"x starts grid of start points); got {starts!r}"

@@ -194,7 +194,12 @@ def hold_bodies(scene: Scene, state: State, bodies) -> Scene:
     bodies = [int(b) for b in bodies]
     if not bodies:
         return scene
-    q_all = np.asarray(metrics.bodies(scene, state)[0])
+    return held_at(scene, np.asarray(metrics.bodies(scene, state)[0]), bodies)
+
+
+def held_at(scene: Scene, q_all: np.ndarray, bodies: list[int]) -> Scene:
+    """:func:`hold_bodies` for the poses ``q_all`` ``(bodies, 3)`` of every body (grains
+    first) at the time they are held."""
     m = scene.motion
     pose0 = np.asarray(m.pose0).copy()
     amplitude = np.asarray(m.amplitude).copy()

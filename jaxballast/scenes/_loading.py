@@ -26,7 +26,7 @@ from .._simulate import simulate
 from .._state import Run, State, ToolState
 from .._timestep import DEFAULT_ACCURACY, step_for
 from .._tools import Tools
-from ._compact import bed_measure, hold_bodies
+from ._compact import bed_measure, held_at
 
 __all__ = [
     "Sleeper", "Loading", "add_boundary", "sleeper_on_bed", "load_sleeper", "bed_top_over",
@@ -246,13 +246,12 @@ def release_sleeper(scene: Scene, state: State, body: int, sleeper: Sleeper) -> 
         )
     q_all, v_all = (np.asarray(a) for a in metrics.bodies(scene, state))
     pose, vel = q_all[scene.n_grains + body], v_all[scene.n_grains + body]
-    held = hold_bodies(scene, state, [body])
-    zeros = np.zeros_like(np.asarray(held.motion.amplitude))
-    released = dataclasses.replace(held, motion=held.motion.replace(amplitude=zeros))
-    released = released.with_tools(None)
-    if released.motion.harmonic_sin is not None:
-        released = released.with_harmonics(None, None)
-    released = _loaded(released, body, sleeper, float(state.t))
+    held = held_at(scene, q_all, [body]).motion
+    still = held.replace(  # every vibration stops
+        amplitude=np.zeros_like(np.asarray(held.amplitude)), harmonic_sin=None,
+        harmonic_cos=None,
+    )  # fmt: skip
+    released = _loaded(dataclasses.replace(scene, motion=still), body, sleeper, float(state.t))
     free = np.asarray(released.tools.free[0], bool)
     dtype = state.q.dtype
     start = ToolState(
