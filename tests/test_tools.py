@@ -239,6 +239,8 @@ def test_holding_a_driven_sleeper_keeps_it_where_it_is():
     np.testing.assert_allclose(np.asarray(jb.metrics.bodies(held, state)[0])[-1], before,
                                atol=1e-15)  # fmt: skip
     assert not np.any(np.asarray(held.motion.amplitude))
+    with pytest.raises(ValueError, match=r"bodies must be boundary indices in \[0, 4\); got 4"):
+        hold_bodies(driven, state, [3, 4])
     later = dataclasses.replace(state, t=jnp.asarray(0.02))  # and it stays there
     np.testing.assert_allclose(np.asarray(jb.metrics.bodies(held, later)[0])[-1, 0], before[0],
                                atol=1e-15)  # fmt: skip
