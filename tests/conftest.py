@@ -35,6 +35,21 @@ if os.environ.get("JAXBALLAST_TEST_XLA_DEFAULTS", "0") != "1" and _FAST_COMPILE 
 if os.environ.get("JAXBALLAST_TEST_EQX_RAISE", "0") != "1":
     os.environ.setdefault("EQX_ON_ERROR", "nan")
 
+# One core per pytest-xdist worker when there are as many workers as cores: XLA:CPU runs a
+# program's independent kernels on several threads, which on a busy machine costs more CPU
+# than it saves (a 20-grain run: 6.2 s of CPU in 4.3 s on two threads, 5.4 s on one core),
+# and two workers' threads then contend for the same cores. Set before JAX starts its CPU
+# client (it sizes its thread pool from this affinity); JAXBALLAST_TEST_PIN=0 leaves it.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
+if (
+    _WORKER.startswith("gw")
+    and os.environ.get("JAXBALLAST_TEST_PIN", "1") != "0"
+    and hasattr(os, "sched_setaffinity")
+):
+    _cpus = sorted(os.sched_getaffinity(0))
+    if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) >= len(_cpus) > 1:
+        os.sched_setaffinity(0, {_cpus[int(_WORKER[2:]) % len(_cpus)]})
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -47,6 +62,43 @@ if _USE_CACHE:
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+# XLA's optimisation passes cost more than they save in most tests, which run a few hundred
+# steps of a small scene: with jax's "disable most optimizations" flag (LLVM at level 0, no
+# expensive passes) a run program compiles in about half the time and runs up to about a
+# third slower. Tests whose runs are long enough for the optimised code to pay are marked
+# `optimized` and compile as a user's program does. The flag is set before each test's setup,
+# so a module fixture compiles at the level of the first test that asks for it; the
+# persistent cache keys programs by their compile options, so levels never mix there.
+# JAXBALLAST_TEST_OPTIMIZE=1 compiles every test with XLA's defaults.
+_OPTIMIZE_ALL = os.environ.get("JAXBALLAST_TEST_OPTIMIZE", "0") == "1"
+
+
+# The modules that take longest, first: pytest-xdist hands each module (`--dist loadscope`) to
+# the next free worker in this order, so the workers finish together instead of one of them
+# running a long module alone at the end. A module not named keeps its collection order.
+_FIRST = (
+    "test_scenefile.py",
+    "test_tune.py",
+    "test_notebooks.py",
+    "test_tools.py",
+    "test_physics.py",
+    "test_driver.py",
+    "test_hard_cases.py",
+    "test_explicit.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(_FIRST)))  # stable
+
+
+def pytest_runtest_setup(item):
+    """The compile level of this test's programs (and of the subprocesses it starts)."""
+    fast = not (_OPTIMIZE_ALL or item.get_closest_marker("optimized") is not None)
+    jax.config.update("jax_disable_most_optimizations", fast)
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if fast else "0"
 
 
 def pytest_unconfigure(config):

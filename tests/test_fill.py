@@ -10,6 +10,8 @@ import jaxballast as jb
 from jaxballast import _metrics
 from jaxballast.scenes import FillSpec, fill, fill_scene, place_above
 
+pytestmark = pytest.mark.optimized  # its fills run to rest (see conftest.py)
+
 
 def test_place_above_gives_no_overlap_inside_the_box():
     polys = jb.generate_polygons(40, seed=3)

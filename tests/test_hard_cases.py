@@ -152,6 +152,7 @@ def _stiff_grains(seed):
     return polys
 
 
+@pytest.mark.optimized
 @pytest.mark.parametrize("seed", [3, 7])
 def test_stiff_contacts_park_bounded_explicit_diverges(seed):
     """k_c = 20000 rad/s (ten times the default), h k_c = 0.7, about four times the explicit
@@ -219,6 +220,7 @@ def _needles_and_stars(seed=0):
     return polys
 
 
+@pytest.mark.optimized
 def test_needles_and_nonconvex_grains_energy_bounded():
     """Needles (tip angle 5 degrees before chamfering, so the sliver ends are about a
     millimetre wide) and non-convex grains dropped into the box with Park (default k_c,
@@ -258,6 +260,7 @@ def _block_on_light_grains():
     return _box_scene([*lights, block], _box(), density=density)
 
 
+@pytest.mark.optimized
 def test_mass_ratio_light_grains_under_heavy_block():
     """Three light grains carry a block 1000 times heavier. Every contact's stiffness is
     ``m* k_c^2`` with ``m*`` about the light mass m, so the static depths are

@@ -10,6 +10,8 @@ import pytest
 
 import jaxballast as jb
 
+pytestmark = pytest.mark.optimized  # the notebooks run long (see conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -38,6 +38,8 @@ from helpers import random_convex_polygon
 import jaxballast as jb
 from jaxballast import Park, park_solve
 
+pytestmark = pytest.mark.optimized  # its forward and reverse runs are long (see conftest.py)
+
 N_STEPS, DT = 300, 1e-4  # 30 ms
 THETA = np.array([0.05, 2000.0, 0.9, 100.0, 2e-4])  # v0, k_c, beta, nu, A
 NAMES = ("v0", "k_c", "beta", "nu", "A")

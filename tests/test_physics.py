@@ -28,6 +28,8 @@ import pytest  # noqa: E402
 
 import jaxballast as jb  # noqa: E402
 
+pytestmark = pytest.mark.optimized  # its fixtures run thousands of steps (see conftest.py)
+
 K_C = 2000.0  # rad/s (the default)
 G = 9.81  # m/s^2
 F = 0.6  # friction coefficient (the default)

@@ -14,6 +14,8 @@ from jaxballast import cli, scenefile
 from jaxballast.scenefile import CompactStage, FillStage, SceneFileError
 from jaxballast.scenes import PrismSpec
 
+pytestmark = pytest.mark.optimized  # its stages run long scenes (see conftest.py)
+
 EXAMPLES = sorted((Path(jb.__file__).parent / "scenes" / "examples").glob("*.toml"))
 
 TINY = """

@@ -18,6 +18,8 @@ from jaxballast._timestep import (
 )
 from jaxballast.scenes import fill
 
+pytestmark = pytest.mark.optimized  # its accuracy runs are long (see conftest.py)
+
 FLOOR = [np.array([[-0.5, -0.1], [0.5, -0.1], [0.5, 0.0], [-0.5, 0.0]])]
 SIDE = 0.04  # m
 V_IN = 0.1  # m/s

@@ -16,6 +16,8 @@ import pytest
 
 import jaxballast as jb
 
+pytestmark = pytest.mark.optimized  # its loads run many cycles (see conftest.py)
+
 SIDE = 0.05  # m, the grain
 M, P = 100.0, 2000.0  # kg/m, N/m: the sleeper's mass and preload
 DT = 8e-5  # s (half the stable step)

@@ -15,6 +15,8 @@ from helpers import agrees_on_a_plateau, has_plateau
 import jaxballast as jb
 from jaxballast._tune import forward_value_and_grad
 
+pytestmark = pytest.mark.optimized  # its objectives are run many times (see conftest.py)
+
 DT, DURATION = 5e-5, 0.05  # s
 
 
