@@ -25,13 +25,13 @@ vertices, so a fixed ``V + 4`` capacity per stage is not enough.)
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._compile import one_shot_jit
 from ._geometry import Shapes, world_vertices
 
 __all__ = [
@@ -129,7 +129,7 @@ def _box_area(box):
     return (box[2] - box[0]) * (box[3] - box[1])
 
 
-@jax.jit
+@one_shot_jit
 def porosity(shapes: Shapes, q: Float[Array, "bodies 3"], box: Float[Array, " 4"]):
     """Porosity (-) of the grains inside ``box``:
     ``n = 1 - sum_grains |grain \\cap box| / |box|``, with exact clipped areas.
@@ -192,7 +192,7 @@ def _sparse_solid(edges, grain, box, nx, ny, span):
     return solid, overflow
 
 
-@partial(jax.jit, static_argnames=("nx", "ny", "span"))
+@one_shot_jit(static_argnames=("nx", "ny", "span"))
 def local_porosity(
     shapes: Shapes,
     q: Float[Array, "bodies 3"],
@@ -332,7 +332,7 @@ def speed_stats(shapes: Shapes, v: Float[Array, "bodies 3"]):
 # ``point (C, 2)`` m, ``force (C, 2)`` N (on body_a; body_b gets -force), ``active (C,) bool``.
 
 
-@partial(jax.jit, static_argnames=("n_bodies",))
+@one_shot_jit(static_argnames=("n_bodies",))
 def contact_force_per_grain(
     n_bodies: int,
     body_a: Int[Array, " C"],
@@ -369,7 +369,7 @@ def _distinct_pairs(body_a, body_b, active) -> _Pairs:
     return _Pairs(lo, hi, order, valid, first, segment)
 
 
-@partial(jax.jit, static_argnames=("n_bodies",))
+@one_shot_jit(static_argnames=("n_bodies",))
 def contact_partners(
     n_bodies: int, body_a: Int[Array, " C"], body_b: Int[Array, " C"], active: Bool[Array, " C"]
 ) -> Int[Array, " bodies"]:
@@ -384,7 +384,7 @@ def contact_partners(
     return out.at[pairs.lo].add(one, mode="drop").at[pairs.hi].add(one, mode="drop")
 
 
-@partial(jax.jit, static_argnames=("n_grains",))
+@one_shot_jit(static_argnames=("n_grains",))
 def coordination_number(
     n_grains: int, body_a: Int[Array, " C"], body_b: Int[Array, " C"], active: Bool[Array, " C"]
 ) -> Float[Array, ""]:
@@ -415,7 +415,7 @@ class ForceChains(NamedTuple):
     mask: Bool[Array, " C"]
 
 
-@partial(jax.jit, static_argnames=("n_grains",))
+@one_shot_jit(static_argnames=("n_grains",))
 def force_chain_segments(
     q: Float[Array, "bodies 3"],
     body_a: Int[Array, " C"],

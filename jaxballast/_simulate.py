@@ -35,6 +35,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import metrics as _m
+from ._compile import one_shot_filter_jit
 from ._config import is_traced
 from ._contacts import Flags, init_contacts, overflowed, resize_contacts
 from ._diffrax_compat import short_clip_chain
@@ -101,7 +102,7 @@ class Checkpoint:
     run_key: tuple
 
 
-@eqx.filter_jit
+@one_shot_filter_jit
 def initial_state(scene: Scene, q, v=None, t=0.0) -> State:
     """The state at time ``t`` (s) for grain poses ``q`` and velocities ``v`` ``(grains,
     3)`` (default at rest)."""
@@ -1011,7 +1012,7 @@ def _energy(scene: Scene, state: State):
     return _energy_of(scene, state, _m.contacts(scene, state))
 
 
-@eqx.filter_jit
+@one_shot_filter_jit
 def _energy_of(scene: Scene, state: State, cf):
     return (
         _m.kinetic_energy(scene, state)

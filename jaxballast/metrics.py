@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,6 +28,7 @@ from jaxtyping import Array, Float
 
 from . import _dynamics
 from . import _metrics as m
+from ._compile import one_shot_filter_jit
 from ._contacts import update_contacts
 from ._dynamics import all_bodies, observe, start_tools
 from ._forces import ContactForces, body_loads
@@ -180,7 +180,7 @@ def speeds(scene, state: State) -> tuple[Float[Array, ""], Float[Array, ""]]:
     return jnp.mean(speed), jnp.max(speed)
 
 
-@eqx.filter_jit
+@one_shot_filter_jit
 def contacts(scene, state: State) -> ContactForces:
     """The contact forces acting in ``state`` (the compact list; the friction history is
     read, not advanced): bodies, points, normals, depths, normal and tangential forces."""

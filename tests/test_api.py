@@ -121,7 +121,8 @@ def test_import_scan_sees_relative_imports():
 # Pipeline order: a module may import only modules listed before it (no import circle, and
 # the types in _state sit below everything that uses them).
 LAYERS = [
-    "_version", "_buffers", "_diffrax_compat", "_state", "_config", "_geometry", "_grading",
+    "_version", "_buffers", "_diffrax_compat", "_compile", "_state", "_config", "_geometry",
+    "_grading",
     "_boundaries", "_tools",
     "_scene",
     "_broadphase", "_narrowphase", "_forces", "_contacts", "_dynamics", "_metrics", "metrics",

@@ -117,6 +117,38 @@ def test_a_block_does_not_sink_into_a_random_bed(twenty):
     assert block.bounds[1] > float(jb.metrics.mean_grain_size(bed))
 
 
+def test_the_metrics_programs_compiled_once_per_state_match_xlas_defaults(twenty):
+    """The programs a run evaluates once per state (jaxballast/_compile.py: contact forces,
+    energy, porosity maps, force chains) compile without LLVM's optimisation; on the settled
+    bed they give what the same functions compiled with XLA's defaults give."""
+    import equinox as eqx
+    import jax
+
+    from jaxballast import _simulate
+    from jaxballast._compile import ONE_SHOT_OPTIONS
+
+    assert ONE_SHOT_OPTIONS["xla_backend_optimization_level"] == 0
+    _, _, box, run = twenty
+    scene, final = run.scene, run.final
+    cf = jb.metrics.contacts(scene, final)
+    ref = eqx.filter_jit(jb.metrics.contacts.__wrapped__)(scene, final)
+    assert int(np.sum(np.asarray(cf.mask))) >= scene.n_grains  # a bed: many contacts
+    for a, b in zip(jax.tree_util.tree_leaves(cf), jax.tree_util.tree_leaves(ref), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-15)
+    pairs = [
+        (_simulate._energy_of, (scene, final, cf)),
+        (_metrics.porosity, (scene.shapes, jb.metrics.bodies(scene, final)[0], np.asarray(box))),
+    ]
+    for f, args in pairs:
+        default = eqx.filter_jit(f.__wrapped__)(*args)
+        assert float(f(*args)) == pytest.approx(float(default), rel=1e-9)
+    per_grain = jb.metrics.contact_force_per_grain(scene, final, cf)
+    default = jax.jit(_metrics.contact_force_per_grain.__wrapped__, static_argnames="n_bodies")(
+        scene.n_bodies, cf.body_a, cf.body_b, cf.force, cf.mask
+    )
+    np.testing.assert_allclose(np.asarray(per_grain), np.asarray(default), rtol=1e-9)
+
+
 @pytest.mark.slow  # the block on a random bed is the CI case
 def test_a_block_rests_flat_on_a_layer_of_grains():
     """Six hexagons side by side on the floor, each turned by up to 0.02 rad (their top faces

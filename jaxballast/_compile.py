@@ -1,0 +1,50 @@
+"""How the library compiles the programs it runs once per state rather than once per step.
+
+The contact forces of one state, its energy, its porosity maps, force chains and contact
+statistics, and a new state's first contact list are each evaluated once or a few times per
+run, so their compile time, not their run time, is what a user waits for. Called on
+concrete arrays, they are compiled with XLA's LLVM optimisation off and its expensive passes
+skipped: the contact-force program of a 20-grain scene then takes about 60 % of the time to
+trace and compile (1.3 s against 2.2 s on one core) and one evaluation takes 1.9 ms instead
+of 0.6 ms. Called on traced values (inside a run program, under ``jax.vmap`` or
+``jax.grad``) they are the plain jitted functions, inlined and compiled as their caller is;
+JAX allows compile options on top-level programs only. The run programs, whose step is
+evaluated thousands of times, keep XLA's defaults.
+"""
+
+import functools
+
+import equinox as eqx
+import jax
+
+#: XLA options of the programs run once per state (see the module docstring).
+ONE_SHOT_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _traced(args, kwargs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs)))
+
+
+def _dispatch(fun, plain, cheap):
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        return (plain if _traced(args, kwargs) else cheap)(*args, **kwargs)
+
+    return call
+
+
+def one_shot_filter_jit(fun):
+    """:func:`equinox.filter_jit`, with :data:`ONE_SHOT_OPTIONS` when called on concrete
+    arrays. ``__wrapped__`` is `fun`."""
+    return _dispatch(
+        fun, eqx.filter_jit(fun), eqx.filter_jit(fun, compiler_options=ONE_SHOT_OPTIONS)
+    )
+
+
+def one_shot_jit(fun=None, **kwargs):
+    """:func:`jax.jit` (`kwargs`: e.g. ``static_argnames``), with :data:`ONE_SHOT_OPTIONS`
+    when called on concrete arrays. ``__wrapped__`` is `fun`."""
+    if fun is None:
+        return functools.partial(one_shot_jit, **kwargs)
+    cheap = jax.jit(fun, compiler_options=ONE_SHOT_OPTIONS, **kwargs)
+    return _dispatch(fun, jax.jit(fun, **kwargs), cheap)
