@@ -436,12 +436,12 @@ def _begin(solver, scene: Scene, state: State, dt) -> State:
     return dataclasses.replace(state, contacts=_start(solver, scene, state, dt))
 
 
-@eqx.filter_jit
+@one_shot_filter_jit
 def _start_tools(scene, state):
     return start_tools(scene, state.t, state.q.dtype)
 
 
-@eqx.filter_jit
+@one_shot_filter_jit
 def _start(solver, scene, state, dt):
     return solver.start(scene, state, dt)
 

@@ -74,6 +74,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._compile import one_shot_filter_jit
 from .._contacts import ContactState, commit, detect, init_contacts
 from .._dynamics import (
     accelerations,
@@ -561,6 +562,6 @@ def _park_step(solver: Park, t0, t1, y0: Kin, scene: Scene, solver_state: ParkSt
     return solver._step(t0, t1, y0, scene, solver_state)
 
 
-@eqx.filter_jit
+@one_shot_filter_jit
 def _start(scene, state, dt):
     return Park().start(scene, state, dt)
