@@ -1,15 +1,16 @@
 """How the library compiles the programs it runs once per state rather than once per step.
 
-The contact forces of one state, its energy, its porosity maps, force chains and contact
-statistics, a new state's first contact list and a run's starting solver state are each
-evaluated once or a few times per run, so their compile time, not their run time, is what a
-user waits for. Called on concrete arrays, they are compiled with XLA's LLVM optimisation
-off and its expensive passes skipped: the contact-force program of a 20-grain scene then
-takes about 60 % of the time to trace and compile (1.3 s against 2.2 s on one core) and one
-evaluation takes 1.9 ms instead of 0.6 ms. Called on traced values (inside a run program,
-under ``jax.vmap`` or ``jax.grad``) they are the plain jitted functions, inlined and
-compiled as their caller is; JAX allows compile options on top-level programs only. The
-run programs, whose step is evaluated thousands of times, keep XLA's defaults.
+The contact forces of one state, its energy, its summaries (over one state or a saved
+trajectory), porosity maps, surface heights, force chains and contact statistics, a new
+state's first contact list and a run's starting solver state are each evaluated once or a
+few times per run, so their compile time, not their run time, is what a user waits for.
+Called on concrete arrays, they are compiled with XLA's LLVM optimisation off and its
+expensive passes skipped: the contact-force program of a 20-grain scene then takes about
+60 % of the time to trace and compile (1.3 s against 2.2 s on one core) and one evaluation
+takes 1.9 ms instead of 0.6 ms. Called on traced values (inside a run program, under
+``jax.vmap`` or ``jax.grad``) they are the plain jitted functions, inlined and compiled as
+their caller is; JAX allows compile options on top-level programs only. The run programs,
+whose step is evaluated thousands of times, keep XLA's defaults.
 """
 
 import functools

@@ -95,7 +95,7 @@ def _edges_area(p, r, emask, box: Float[Array, " 4"]) -> Float[Array, ""]:
     return -jnp.sum(jnp.where(emask, jnp.sign(dx) * integral, 0.0))
 
 
-@jax.jit
+@one_shot_jit
 def clip_area(
     vertices: Float[Array, "V 2"], vmask: Bool[Array, " V"], box: Float[Array, " 4"]
 ) -> Float[Array, ""]:
@@ -250,7 +250,7 @@ def _edges_top(p, r, emask, xa, xb) -> Float[Array, ""]:
     return jnp.max(jnp.where(hit, top, -jnp.inf))
 
 
-@jax.jit
+@one_shot_jit
 def surface_height(
     shapes: Shapes, q: Float[Array, "bodies 3"], x_edges: Float[Array, " K1"]
 ) -> Float[Array, " K"]:
@@ -450,7 +450,7 @@ def force_chain_segments(
 # Summaries
 
 
-@jax.jit
+@one_shot_jit
 def summary(
     shapes: Shapes, q: Float[Array, "bodies 3"], v: Float[Array, "bodies 3"], box
 ) -> dict[str, Float[Array, ""]]:
@@ -466,7 +466,7 @@ def summary(
     }
 
 
-@jax.jit
+@one_shot_jit
 def series(
     shapes: Shapes, qs: Float[Array, "T bodies 3"], vs: Float[Array, "T bodies 3"], box
 ) -> dict[str, Float[Array, " T"]]:
