@@ -29,7 +29,14 @@ def _traced(args, kwargs) -> bool:
 def _dispatch(fun, plain, cheap):
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        return (plain if _traced(args, kwargs) else cheap)(*args, **kwargs)
+        if _traced(args, kwargs):
+            return plain(*args, **kwargs)
+        try:
+            return cheap(*args, **kwargs)
+        except ValueError as error:  # concrete arguments inside another trace (a closure)
+            if "compiler_options" not in str(error):
+                raise
+            return plain(*args, **kwargs)
 
     return call
 

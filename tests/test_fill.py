@@ -147,6 +147,13 @@ def test_the_metrics_programs_compiled_once_per_state_match_xlas_defaults(twenty
         scene.n_bodies, cf.body_a, cf.body_b, cf.force, cf.mask
     )
     np.testing.assert_allclose(np.asarray(per_grain), np.asarray(default), rtol=1e-9)
+    # inside another program (here a closure over the concrete bed, and under vmap) they are
+    # the plain jitted functions: JAX takes compile options on top-level programs only
+    inside = jax.jit(lambda: jb.metrics.contacts(scene, final).depth)()
+    np.testing.assert_allclose(np.asarray(inside), np.asarray(ref.depth), rtol=1e-9, atol=1e-15)
+    twice = jax.tree_util.tree_map(lambda a: np.stack([a, a]), final)
+    ke = jax.vmap(lambda s: _simulate._energy_of(scene, s, cf))(twice)
+    assert float(ke[1]) == pytest.approx(float(_simulate._energy_of(scene, final, cf)), rel=1e-9)
 
 
 @pytest.mark.slow  # the block on a random bed is the CI case
