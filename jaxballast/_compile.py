@@ -9,8 +9,9 @@ expensive passes skipped: the contact-force program of a 20-grain scene then tak
 60 % of the time to trace and compile (1.3 s against 2.2 s on one core) and one evaluation
 takes 1.9 ms instead of 0.6 ms. Called on traced values (inside a run program, under
 ``jax.vmap`` or ``jax.grad``) they are the plain jitted functions, inlined and compiled as
-their caller is; JAX allows compile options on top-level programs only. The run programs,
-whose step is evaluated thousands of times, keep XLA's defaults.
+their caller is, and so they are when called on concrete arrays inside another trace (a
+closure under ``jax.jit``): JAX allows compile options on top-level programs only. The run
+programs, whose step is evaluated thousands of times, keep XLA's defaults.
 """
 
 import functools
