@@ -156,7 +156,8 @@ def compaction_objective(
         raise ValueError(f"compaction_objective: window must be in (0, 1]; got {window!r}")
     if not (isinstance(n_saves, int) and n_saves >= 1):
         raise ValueError(f"compaction_objective: n_saves must be an integer >= 1; got {n_saves!r}")
-    if not (isinstance(rest, (int, float)) and math.isfinite(rest) and rest >= 0):
+    number = isinstance(rest, (int, float)) and not isinstance(rest, bool)
+    if not (number and math.isfinite(rest) and rest >= 0):
         raise ValueError(f"compaction_objective: rest must be a number >= 0 (s); got {rest!r}")
     if is_traced(direction):
         d = jnp.asarray(direction)

@@ -191,16 +191,22 @@ def hold_bodies(scene: Scene, state: State, bodies) -> Scene:
     offsets and harmonics are zeroed. A later stage that sets the scene's motion anew then
     starts them from where they are, with no jump in their prescribed axes (a tool's free
     axes follow its own state)."""
-    bodies = list(bodies)
-    nb = scene.n_boundaries
+    bodies = boundary_indices(scene, bodies, "hold_bodies: bodies must be boundary indices")
+    if not bodies:
+        return scene
+    return held_at(scene, np.asarray(metrics.bodies(scene, state)[0]), bodies)
+
+
+def boundary_indices(scene: Scene, bodies, what: str) -> list[int]:
+    """`bodies` as a list of boundary indices of ``scene``; a ``ValueError`` starting with
+    `what` (e.g. ``"f: bodies must be boundary indices"``) names the first that is not an
+    integer in ``[0, n_boundaries)``."""
+    bodies, nb = list(bodies), scene.n_boundaries
     bad = [b for b in bodies if isinstance(b, bool) or not isinstance(b, (int, np.integer))
            or not 0 <= b < nb]  # fmt: skip
     if bad:
-        raise ValueError(f"hold_bodies: bodies must be boundary indices in [0, {nb}); got "
-                         f"{bad[0]!r}")  # fmt: skip
-    if not bodies:
-        return scene
-    return held_at(scene, np.asarray(metrics.bodies(scene, state)[0]), [int(b) for b in bodies])
+        raise ValueError(f"{what} in [0, {nb}); got {bad[0]!r}")
+    return [int(b) for b in bodies]
 
 
 def held_at(scene: Scene, q_all: np.ndarray, bodies: list[int]) -> Scene:

@@ -26,7 +26,7 @@ from .._simulate import simulate
 from .._state import Run, State, ToolState
 from .._timestep import DEFAULT_ACCURACY, step_for
 from .._tools import Tools
-from ._compact import bed_measure, held_at
+from ._compact import bed_measure, boundary_indices, held_at
 
 __all__ = [
     "Sleeper", "Loading", "add_boundary", "sleeper_on_bed", "load_sleeper", "bed_top_over",
@@ -234,15 +234,12 @@ def release_sleeper(scene: Scene, state: State, body: int, sleeper: Sleeper) -> 
     scene stops: the tamping unit that held it, or an earlier stage's drive, has let go.
     Its size and position are the body's own (``sleeper.width``, ``height`` and ``x`` are
     not used). The scene may already have this body, and only it, as its tool."""
-    nb = scene.n_boundaries
-    if isinstance(body, bool) or not isinstance(body, (int, np.integer)) or not 0 <= body < nb:
-        raise ValueError(f"release_sleeper: body must be a boundary index in [0, {nb}); got "
-                         f"{body!r}")  # fmt: skip
-    if scene.tools is not None and [int(b) for b in np.asarray(scene.tools.bodies)] != [body]:
+    (body,) = boundary_indices(scene, [body], "release_sleeper: body must be a boundary index")
+    tools = None if scene.tools is None else [int(b) for b in np.asarray(scene.tools.bodies)]
+    if tools is not None and tools != [body]:
         raise ValueError(
-            f"release_sleeper: the scene's tools are the boundary bodies "
-            f"{[int(b) for b in np.asarray(scene.tools.bodies)]}; the sleeper (body {body}) "
-            "must be its only tool"
+            f"release_sleeper: the scene's tools are the boundary bodies {tools}; the sleeper "
+            f"(body {body}) must be its only tool"
         )
     q_all, v_all = (np.asarray(a) for a in metrics.bodies(scene, state))
     pose, vel = q_all[scene.n_grains + body], v_all[scene.n_grains + body]
