@@ -126,7 +126,7 @@ class Capacity:
     """
 
     pairs: int = 1024
-    cell: int = 8
+    cell: int = 16
     skin: float = 0.005
     contacts: int = 2048
     candidates: int | None = None

@@ -35,7 +35,7 @@ from ._scene import Scene
 __all__ = [
     "Flags", "ContactState", "init_contacts", "detect", "evaluate", "commit", "update_contacts",
     "refresh_pairs", "all_pairs", "resize_contacts", "overflowed", "with_new_boundaries",
-    "MEMBERS", "members_axis",
+    "MEMBERS", "members_axis", "any_member",
 ]  # fmt: skip
 
 MEMBERS = "jaxballast_members"  # the axis name of an ensemble's jax.vmap over its members
@@ -60,6 +60,15 @@ def members_axis(name: str = MEMBERS):
         yield
     finally:
         _MEMBERS_AXIS.reset(token)
+
+
+def any_member(flag: Bool[Array, ""]) -> Bool[Array, ""]:
+    """``flag`` or-ed over the members of the ensemble being traced (:func:`members_axis`:
+    the same value for every member), or ``flag`` itself outside one."""
+    axis = _MEMBERS_AXIS.get()
+    if axis is None:
+        return flag
+    return jax.lax.psum(flag.astype(jnp.int32), axis) > 0
 
 
 class Flags(eqx.Module):
@@ -175,16 +184,14 @@ def refresh_pairs(scene: Scene, q: Float[Array, "grains 3"], cs: ContactState) -
         flags = eqx.tree_at(lambda f: f.rebuilds, flags, flags.rebuilds + 1)
         return ContactState(new, q, xi, edge, flags)
 
-    axis = _MEMBERS_AXIS.get()
-    if axis is None:
+    if _MEMBERS_AXIS.get() is None:
         return jax.lax.cond(need, rebuild, lambda cs: cs, cs)
-    anyone = jax.lax.psum(need.astype(jnp.int32), axis) > 0  # the same for every member
 
     def where_needed(cs):
         new = rebuild(cs)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(need, a, b), new, cs)
 
-    return jax.lax.cond(anyone, where_needed, lambda cs: cs, cs)
+    return jax.lax.cond(any_member(need), where_needed, lambda cs: cs, cs)
 
 
 def all_pairs(scene: Scene, q_all: Float[Array, "bodies 3"], cs: ContactState):

@@ -369,10 +369,13 @@ def default_capacity(n_grains: int, skin: float = 0.005) -> Capacity:
     """Buffer sizes for a dense 2-D packing of ``n_grains``: a settled bed of ballast grains
     uses about 2.7 candidate pairs, 1.8 vertex contacts and 4.3 edge-test candidates per
     grain (experiments/README.md); the margins here are about 1.2-1.5x, and ``simulate``
-    grows any buffer that overflows."""
+    grows any buffer that overflows. A hash bucket of the cell list holds up to 16 grains: a
+    settled bed needs 9-15 (its grains and those of other cells hashed to the same bucket),
+    and a larger bucket costs a run no measurable time (it is read only when the neighbour
+    list is rebuilt), while an overflow costs a rerun."""
     n = n_grains
     return Capacity(
-        pairs=3 * n + 16, cell=8, skin=skin, contacts=3 * n + 64, candidates=6 * n + 128
+        pairs=3 * n + 16, cell=16, skin=skin, contacts=3 * n + 64, candidates=6 * n + 128
     )
 
 

@@ -37,7 +37,7 @@ from jaxtyping import Array, Float
 from . import metrics as _m
 from ._compile import one_shot_filter_jit
 from ._config import is_traced
-from ._contacts import Flags, init_contacts, overflowed, resize_contacts
+from ._contacts import Flags, any_member, init_contacts, overflowed, resize_contacts
 from ._diffrax_compat import short_clip_chain
 from ._dynamics import (
     accelerations,
@@ -545,11 +545,16 @@ def _series_fn(scene: Scene, n_columns, fresh: bool, grid=None):
 
 
 def _events(scene: Scene, origin, settle: Settle | None, grain: bool):
+    """The run's stop rules: a hard failure (:data:`HARD` status bits), and with `settle`
+    the settle rule. Traced for the members of an ensemble (:func:`members_axis`), a hard
+    failure of any member stops them all: the ensemble then grows its buffers and runs
+    again, or raises, and the members' time after the failure would be wasted."""
     hard = int(HARD)
     if grain:
-        stop = lambda t, y, args, **kw: (decode_status(y.status) & hard) > 0
+        failed = lambda t, y: (decode_status(y.status) & hard) > 0
     else:
-        stop = lambda t, y, args, **kw: _reference_stop(scene, t, y)
+        failed = lambda t, y: _reference_stop(scene, t, y)
+    stop = lambda t, y, args, **kw: any_member(failed(t, y))
     if settle is None:
         return diffrax.Event(stop)
     ke, t_min = settle.kinetic_energy, settle.min_time

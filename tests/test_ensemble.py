@@ -1,6 +1,7 @@
 """Ensembles (jaxballast/_ensemble.py): many beds as one batched program, vmapped on one
 device and sharded over several. Units: m, s."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 import jaxballast as jb
+from jaxballast._ensemble import _batched
 from jaxballast.scenes import FillSpec, fill_scene
 
 DT, T, SAVES = 1e-4, 0.1, 4
@@ -46,6 +48,17 @@ def test_overflowing_buffers_are_grown_and_the_batch_run_again():
     starts = [jb.initial_state(s, st.q) for s, st in zip(small, states, strict=True)]
     ens = jb.ensemble(small, starts, T, DT, n_saves=SAVES)
     assert ens.retries >= 1 and int(np.max(np.asarray(ens.solution.status))) == 0
+    # a batch that overflows: the member that overflows first stops every member at once
+    # (room for 4 vertex contacts: each member alone overflows as its grains land, at its
+    # own time)
+    late = dataclasses.replace(scenes[0].capacity, contacts=4, candidates=None)
+    short = [s.with_capacity(late) for s in scenes]
+    starts = [jb.initial_state(s, st.q) for s, st in zip(short, states, strict=True)]
+    alone = [float(jb.solve(s, st, T, DT).final.t) for s, st in zip(short, starts, strict=True)]
+    assert alone[0] != alone[1] and max(alone) < T
+    first = _batched(*jb.stack_members(short, starts), T, DT, SAVES, False, None, None)
+    assert np.any(np.asarray(first.status) & jb.Status.OVERFLOW)
+    np.testing.assert_array_equal(np.asarray(first.final.t), min(alone))
     assert ens.scene.capacity.contacts > tiny.contacts
     for i, (scene, state) in enumerate(zip(scenes, states, strict=True)):
         one = jb.solve(scene, state, T, DT, n_saves=SAVES)
