@@ -331,7 +331,8 @@ def solve(
         ts = save_times(state.t, step, jnp.maximum(jnp.round(duration / step), 1.0), n_saves)
     return _solve(
         scene, state, duration, step, run.first_step(dtype), ts, solver=run.solver,
-        n_saves=n_saves, series=series, n_columns=run.n_columns, grid=run.grid, settle=settle,
+        n_saves=n_saves, series=series, n_columns=run.n_columns, grid=run.grid,
+        settle=_settle_rule(settle, dtype),
         controller=run.controller, max_steps=bound, adjoint=adjoint,
         progress=max(1, steps // 200) if progress else 0, adaptive=run.adaptive,
         t_origin=jnp.asarray(state.t, dtype),
@@ -544,7 +545,23 @@ def _series_fn(scene: Scene, n_columns, fresh: bool, grid=None):
     return fn
 
 
-def _events(scene: Scene, origin, settle: Settle | None, grain: bool):
+class _SettleRule(eqx.Module):
+    """A :class:`Settle` as the run program takes it: its thresholds traced, so that beds
+    of different masses (thresholds) share one compiled program."""
+
+    kinetic_energy: Array  # J/m
+    min_time: Array  # s
+
+
+def _settle_rule(settle: Settle | None, dtype) -> _SettleRule | None:
+    if settle is None:
+        return None
+    return _SettleRule(
+        jnp.asarray(settle.kinetic_energy, dtype), jnp.asarray(settle.min_time, dtype)
+    )
+
+
+def _events(scene: Scene, origin, settle: _SettleRule | None, grain: bool):
     """The run's stop rules: a hard failure (:data:`HARD` status bits), and with `settle`
     the settle rule. Traced for the members of an ensemble (:func:`members_axis`), a hard
     failure of any member stops them all: the ensemble then grows its buffers and runs
@@ -828,7 +845,8 @@ def simulate(
                     scene, st, jnp.asarray(n * h, dtype), jnp.asarray(h, dtype),
                     run.first_step(dtype), None if ts is None else jnp.asarray(ts, dtype),
                     solver=run.solver, n_saves=n_saves, series=series,
-                    n_columns=run.n_columns, grid=run.grid, settle=settle,
+                    n_columns=run.n_columns, grid=run.grid,
+                    settle=_settle_rule(settle, dtype),
                     controller=run.controller,
                     max_steps=steps, adjoint=adjoint, progress=0, adaptive=run.adaptive,
                     t_origin=jnp.asarray(t0, dtype),

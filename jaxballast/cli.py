@@ -305,7 +305,8 @@ def run_tune(args: argparse.Namespace) -> int:
         columns["fd_gradient"] = np.array([float(p["source"] == "fd") for p in path])
         save_series(folder / "tune.csv", dict(iteration=np.arange(len(path), dtype=float),
                                                 **columns))  # fmt: skip
-        _write_png(folder / "tune.png", viz.plot_tuning(tuned.path, sf.tune.bounds), False)
+        figure = viz.plot_tuning(tuned.path, sf.tune.bounds, starts=tuned.starts)
+        _write_png(folder / "tune.png", figure, False)
 
     try:
         _write_outputs(args.out, write, args.overwrite, TUNE_OUTPUTS)

@@ -298,25 +298,41 @@ def save(fig: Figure | Axes, path, overwrite: bool = False, dpi: int = 150) -> P
     return path
 
 
-def plot_tuning(path, bounds=None, fig: Figure | None = None) -> Figure:
+def plot_tuning(path, bounds=None, fig: Figure | None = None, starts=()) -> Figure:
     """A tuning's path (:attr:`jaxballast.Tuned.path`): the objective against iteration, and
     the iterates in the (frequency, amplitude) plane with the bounds and the peak
-    acceleration limit of `bounds` (a :class:`jaxballast.TuneBounds`), the best marked."""
+    acceleration limit of `bounds` (a :class:`jaxballast.TuneBounds`), the best marked.
+    `starts` (:attr:`jaxballast.Tuned.starts`, a global start's points): drawn in the plane
+    coloured by their objective, a coarse map of it; the best point is then the best of
+    the start points and the path, as :attr:`jaxballast.Tuned.best`."""
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     fig = fig or plt.figure(figsize=(10, 4))
     ax1, ax2 = fig.subplots(1, 2)
     values = np.array([s.value for s in path])
     f = np.array([s.frequency for s in path])
     a = np.array([s.amplitude for s in path])
-    best = int(np.argmin(values))
-    ax1.plot(np.arange(len(values)), 1e3 * values, "o-")
-    ax1.plot([best], [1e3 * values[best]], "r*", ms=12)
+    best = min(tuple(starts) + tuple(path), key=lambda s: s.value)
+    ax1.plot(np.arange(len(values)), 1e3 * values, "o-", label="iterations")
+    at = [i for i, s in enumerate(path) if s is best]
+    if at:
+        ax1.plot(at, [1e3 * best.value], "r*", ms=12)
+    if starts:
+        top = min(s.value for s in starts)
+        ax1.axhline(1e3 * top, color="grey", ls=":", lw=1, label="best start point")
+        ax1.legend(fontsize=8)
+    ax1.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax1.set_xlabel("iteration")
     ax1.set_ylabel("objective: change of COG height (mm)")
-    ax2.plot(f, 1e3 * a, "o-", color="C0")
-    ax2.plot([f[0]], [1e3 * a[0]], "ks", label="start")
-    ax2.plot([f[best]], [1e3 * a[best]], "r*", ms=12, label="best")
+    if starts:
+        dots = ax2.scatter([s.frequency for s in starts], [1e3 * s.amplitude for s in starts],
+                           c=[1e3 * s.value for s in starts], cmap="viridis", s=60,
+                           marker="D", label="start points")  # fmt: skip
+        fig.colorbar(dots, ax=ax2, label="objective at the start points (mm)")
+    ax2.plot(f, 1e3 * a, "o-", color="C0", label="iterations")
+    ax2.plot([f[0]], [1e3 * a[0]], "ks", label="first iterate")
+    ax2.plot([best.frequency], [1e3 * best.amplitude], "r*", ms=12, label="best")
     if bounds is not None:
         (f0, f1), (a0, a1) = bounds.frequency, bounds.amplitude
         ax2.add_patch(plt.Rectangle((f0, 1e3 * a0), f1 - f0, 1e3 * (a1 - a0), fill=False,

@@ -66,8 +66,15 @@ def test_tuning_notebook_tunes_beside_a_grid(tmp_path, monkeypatch, capsys):
         assert step.peak_acceleration <= 3.0 + 1e-9 and step.source in ("ad", "fd")
     assert ns["best_grid"][2] == grid[:, 2].min() and tuned.best.value == ns["best"].value
     assert np.isfinite(ns["ratio"]) or np.isnan(ns["ratio"])
+    # the global start: STARTS x STARTS points within the limits, and the given start
+    assert len(tuned.starts) == ns["STARTS"] ** 2 + 1
+    for point in tuned.starts:
+        assert point.peak_acceleration <= 3.0 + 1e-9 and np.isfinite(point.value)
+    # both results judged on the held-out beds, which neither search saw
+    assert ns["held_grid"].shape == ns["held_tuned"].shape == (ns["HELD_OUT"],)
+    assert np.isfinite(ns["gap"]) and ns["sem"] > 0
     out = capsys.readouterr().out
-    assert "gradient check ratio" in out and "grid" in out and "tune" in out
+    assert "gradient check ratio" in out and "held-out" in out and "standard errors" in out
     _pictures(tmp_path, "tuning.png")
 
 

@@ -59,8 +59,12 @@ def test_every_shipped_example_parses():
         if "prism" in sf.source:
             assert isinstance(sf.bed, PrismSpec) and sf.bed.crest_width == 0.6, path
         else:
-            n = 40 if sf.tune is not None else 300  # a tuning repeats its runs: a small bed
+            n = 12 if sf.tune is not None else 300  # a tuning repeats its runs: small beds
             assert sf.bed.n_grains == n and sf.source["bed"]["n_grains"] == n
+        if sf.tune is not None:  # the setting validated against a grid on held-out beds
+            t = sf.tune
+            assert (t.rest, t.ramp, t.duration, t.starts) == (0.05, 0.01, 0.05, 3), path
+            assert t.seeds == (0, 1, 2, 3) and t.mode == "forward" and not t.check, path
 
 
 def test_values_reach_the_typed_objects():

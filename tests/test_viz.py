@@ -150,3 +150,25 @@ def test_save_refuses_to_overwrite(bed, tmp_path):
     assert path.stat().st_size == size
     viz.save(fig, path, overwrite=True)
     _png_ok(path)
+
+
+def test_plot_tuning_maps_the_start_points_and_marks_the_best_of_all(tmp_path):
+    """The path and a global start's points: the points coloured by their objective (a
+    colour bar), the best point (here a start point better than every iterate) starred."""
+    from jaxballast import TuneBounds
+    from jaxballast._tune import TuneStep
+
+    path = [TuneStep(35.0, 5e-4, 2.5, -2e-4, 1e-3), TuneStep(37.0, 4e-4, 2.2, -2.5e-4, 1e-3)]
+    starts = [TuneStep(25.0, 8e-4, 2.0, -3e-4, float("nan"), "start"),
+              TuneStep(45.0, 2e-4, 1.6, -1e-4, float("nan"), "start")]  # fmt: skip
+    bounds = TuneBounds((20.0, 50.0), (1e-4, 1e-3), 3.0)
+    fig = viz.plot_tuning(path, bounds, starts=starts)
+    plane = fig.axes[1]
+    best = [line for line in plane.get_lines() if line.get_label() == "best"][0]
+    assert (best.get_xdata()[0], best.get_ydata()[0]) == (25.0, pytest.approx(0.8))
+    dots = plane.collections[0]
+    np.testing.assert_allclose(dots.get_array(), [-0.3, -0.1])  # mm
+    assert len(fig.axes) == 3  # the colour bar
+    assert not [line for line in fig.axes[0].get_lines() if line.get_marker() == "*"]
+    fig.savefig(tmp_path / "tune.png")
+    _png_ok(tmp_path / "tune.png")

@@ -166,8 +166,13 @@ def fill_scene(
     params: Params | None = None,
     config: PhysicsConfig | None = None,
     capacity: Capacity | None = None,
+    max_vertices: int | None = None,
 ):
     """Build the fill scene and its initial state (grains at rest above the box).
+    `capacity`: the buffers (default :func:`jaxballast.default_capacity` of the bed, with a
+    skin of a tenth of its mean grain size); `max_vertices`: the vertex tables' width
+    (default the bed's largest grain; e.g. ``spec.grading.vertices[1]`` for beds of several
+    seeds that are to share one compiled program).
 
     Returns ``(scene, state, box)`` with ``box = (x0, y0, x1, y1)`` the inner box (m)."""
     polys = generate_polygons(spec.n_grains, spec.grading, seed=spec.seed)
@@ -181,7 +186,7 @@ def fill_scene(
     capacity = capacity or default_capacity(spec.n_grains, skin=0.1 * d_mean)
     scene, q0 = make_scene(
         placed, boundaries, density=spec.density, params=params, config=config,
-        capacity=capacity, container=(0.0, 0.0, width, wall),
+        capacity=capacity, container=(0.0, 0.0, width, wall), max_vertices=max_vertices,
     )  # fmt: skip
     return scene, initial_state(scene, q0), (0.0, 0.0, width, wall)
 
@@ -228,16 +233,21 @@ def fill_members(
 ) -> tuple[list[Scene], list]:
     """One bed of `spec` per seed of `seeds` (>= 1), each poured by :func:`fill` (with
     `fill_kwargs`) into the first seed's box (:meth:`FillSpec.in_box`): an ensemble's
-    members, ready for :func:`jaxballast.stack_members`. **Returns:** the settled scenes
-    and their final states, in the order of `seeds`."""
+    members, ready for :func:`jaxballast.stack_members`. Every bed has the first one's
+    buffers and vertex tables as wide as the grading allows (``spec.grading.vertices[1]``),
+    so the fills share one compiled program. **Returns:** the settled scenes and their final
+    states, in the order of `seeds`."""
     seeds = list(seeds)
     if not seeds:
         raise ValueError("fill_members: give at least one seed")
     scenes, states = [], []
+    width, capacity = spec.grading.vertices[1], None
     for seed in seeds:
-        scene, state, _ = fill_scene(dataclasses.replace(spec, seed=seed), params, config)
+        scene, state, _ = fill_scene(
+            dataclasses.replace(spec, seed=seed), params, config, capacity, max_vertices=width
+        )
         if not scenes:
-            spec = spec.in_box(scene.container)
+            spec, capacity = spec.in_box(scene.container), scene.capacity
         run = fill(scene, state, **fill_kwargs)
         scenes.append(run.scene)
         states.append(run.final)
