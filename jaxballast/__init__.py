@@ -69,6 +69,7 @@ from ._tools import Tools as Tools
 from ._tune import TuneBounds as TuneBounds
 from ._tune import Tuned as Tuned
 from ._tune import TuneStep as TuneStep
+from ._tune import WaveformBounds as WaveformBounds
 from ._tune import compaction_objective as compaction_objective
 from ._tune import ensemble_objective as ensemble_objective
 from ._tune import gradient_check as gradient_check
@@ -90,7 +91,8 @@ __all__ = [
     "mass_properties", "metrics", "pack_shapes", "park_solve", "park_state",
     "reference_simulate", "reference_solve", "save", "save_series", "save_vtk", "save_checkpoint",
     "ensemble", "Ensemble", "Tools", "ToolState", "TuneBounds", "Tuned", "TuneStep",
-    "compaction_objective", "tune", "gradient_check", "ensemble_objective", "stack_members",
+    "WaveformBounds", "compaction_objective", "tune", "gradient_check", "ensemble_objective",
+    "stack_members",
     "load_checkpoint", "checkpoint_writer", "Checkpoint", "sieve_size",
     "simulate", "solve", "stable_step", "accurate_step", "beta_for_restitution",
     "discrete_restitution", "validate_polygon", "world_vertices",

@@ -41,8 +41,8 @@ from ._simulate import solve
 from ._state import State
 
 __all__ = [
-    "TuneBounds", "TuneStep", "Tuned", "compaction_objective", "tune", "gradient_check",
-    "peak_acceleration", "ensemble_objective",
+    "TuneBounds", "TuneStep", "Tuned", "WaveformBounds", "compaction_objective", "tune",
+    "gradient_check", "peak_acceleration", "ensemble_objective",
 ]  # fmt: skip
 
 _G = 9.81  # m/s^2, for the peak acceleration only
@@ -115,6 +115,114 @@ class TuneBounds:
         return np.array([u0, logit(clip((amplitude - a_lo) / (top - a_lo)))])
 
 
+@dataclasses.dataclass(frozen=True)
+class WaveformBounds:
+    """The limits of a tuning over a waveform: the fundamental's frequency and amplitude
+    within `base` (a :class:`TuneBounds`), and `harmonics` more harmonics ``k = 2 ..
+    harmonics + 1`` of the frequency along the vibration's direction, each with a sine and a
+    cosine coefficient (m):
+
+    .. math::  x(\\tau) = A \\sin \\omega\\tau + \\sum_{k=2}^{H+1} S_k \\sin k\\omega\\tau
+               + C_k \\cos k\\omega\\tau
+
+    Each coefficient is at most `max_ratio` times the fundamental's amplitude and, with a
+    peak-acceleration limit ``Gamma_max`` (``base.max_peak_acceleration``), at most its
+    share of the acceleration the fundamental leaves: ``|S_k|, |C_k| <= (Gamma_max g - A
+    omega^2) / (2 H k^2 omega^2)``. The accelerations then add up to at most the limit at
+    every instant (the triangle inequality), so every ``u`` is a feasible point (the
+    fundamental keeps to the limit alone, by `base`), and the map ``u -> point``
+    (``S_k = cap_k tanh u_k``) is smooth but where a cap switches between its two bounds.
+    The bound is safe, not tight: a waveform whose peaks do not coincide could run closer to
+    the limit. `amplitude` bounds the fundamental; the harmonics add to the displacement.
+    :meth:`peak_acceleration` is the waveform's own ``max |x''| / g`` over a period,
+    sampled at `n_samples` points."""
+
+    base: TuneBounds = dataclasses.field(default_factory=TuneBounds)
+    harmonics: int = 2
+    max_ratio: float = 0.5
+    n_samples: int = 1024
+
+    def __post_init__(self):
+        if not isinstance(self.base, TuneBounds):
+            raise ValueError(f"WaveformBounds.base must be a TuneBounds; got {self.base!r}")
+        h = self.harmonics
+        if not (isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 16):
+            raise ValueError(f"WaveformBounds.harmonics must be an integer in [1, 16]; got {h!r}")
+        r = self.max_ratio
+        if not (isinstance(r, (int, float)) and math.isfinite(r) and 0 < r <= 1):
+            raise ValueError(f"WaveformBounds.max_ratio must be in (0, 1]; got {r!r}")
+        n = self.n_samples
+        if not (isinstance(n, int) and n >= 8 * (h + 1)):
+            raise ValueError(
+                f"WaveformBounds.n_samples must be an integer >= {8 * (h + 1)} (8 per period "
+                f"of the highest harmonic); got {n!r}"
+            )
+
+    @property
+    def size(self) -> int:
+        """The number of tuned parameters: ``2 + 2 harmonics``."""
+        return 2 + 2 * self.harmonics
+
+    def point(self, u):
+        """``(frequency, amplitude, sine, cosine)`` of unbounded parameters ``u``
+        ``(2 + 2H,)``: Hz, m, and the harmonics' coefficients ``(H,)`` each (m)."""
+        f, a = self.base.point(u[:2])
+        h = self.harmonics
+        cap = self.caps(f, a)
+        return f, a, cap * jnp.tanh(u[2 : 2 + h]), cap * jnp.tanh(u[2 + h : 2 + 2 * h])
+
+    def caps(self, frequency, amplitude):
+        """The largest ``|S_k|``, ``|C_k|`` (m) at a fundamental, ``(H,)`` (class docstring)."""
+        cap = self.max_ratio * amplitude * jnp.ones(self.harmonics)
+        limit = self.base.max_peak_acceleration
+        if limit is None:
+            return cap
+        w2 = (2 * jnp.pi * frequency) ** 2
+        left = jnp.maximum(limit * _G - amplitude * w2, 0.0)  # m/s^2 the fundamental leaves
+        k = jnp.arange(2, self.harmonics + 2)
+        return jnp.minimum(cap, left / (2 * self.harmonics * k**2 * w2))
+
+    def _accelerations(self, f, a, sine, cosine):
+        """The fundamental's and the harmonics' accelerations (m/s^2) at `n_samples` points
+        of a period, ``(n_samples,)`` each."""
+        phase = 2 * jnp.pi * jnp.arange(self.n_samples) / self.n_samples  # omega tau
+        k = jnp.arange(2, self.harmonics + 2)[:, None]
+        w2 = (2 * jnp.pi * f) ** 2
+        base = -a * w2 * jnp.sin(phase)
+        wave = -w2 * jnp.sum(
+            k**2 * (sine[:, None] * jnp.sin(k * phase) + cosine[:, None] * jnp.cos(k * phase)),
+            axis=0,
+        )
+        return base, wave
+
+    def peak_acceleration(self, frequency, amplitude, sine, cosine) -> float:
+        """The waveform's ``max |x''| / g`` over a period (-), sampled as :meth:`point`."""
+        base, wave = self._accelerations(
+            jnp.asarray(frequency), jnp.asarray(amplitude), jnp.asarray(sine),
+            jnp.asarray(cosine),
+        )  # fmt: skip
+        return float(jnp.max(jnp.abs(base + wave)) / _G)
+
+    def unbounded(self, frequency, amplitude, sine=None, cosine=None) -> np.ndarray:
+        """The ``u`` of a feasible point (harmonics default zero; the inverse of
+        :meth:`point`)."""
+        h = self.harmonics
+        coef = []
+        for name, c in (("sine", sine), ("cosine", cosine)):
+            c = np.zeros(h) if c is None else np.asarray(c, float)
+            if c.shape != (h,):
+                raise ValueError(f"WaveformBounds.unbounded: {name} must be ({h},); got {c.shape}")
+            cap = np.asarray(self.caps(frequency, amplitude))
+            if np.any(np.abs(c) >= cap):
+                raise ValueError(
+                    f"WaveformBounds.unbounded: every {name} coefficient must be below its cap "
+                    f"(max_ratio x amplitude, and its share of the peak acceleration limit) "
+                    f"{cap.tolist()} m; got {c.tolist()}"
+                )
+            coef.append(np.arctanh(c / cap))
+        return np.concatenate([self.base.unbounded(frequency, amplitude), *coef])
+
+
 def peak_acceleration(frequency, amplitude):
     """``Gamma = A (2 pi nu)^2 / g`` (-)."""
     return amplitude * (2 * math.pi * frequency) ** 2 / _G
@@ -137,6 +245,7 @@ def compaction_objective(
     solver=None,
     phase=0.0,
     rest: float = 0.0,
+    harmonics=None,
 ):
     """``J`` (m, module docstring) for a vibration of ``frequency`` (Hz), ``amplitude`` (m)
     and ``phase`` (rad: ``A sin(2 pi f (t - t0) + phase)``) of the boundary bodies `bodies`
@@ -145,9 +254,11 @@ def compaction_objective(
     the saves in the last `window` (a fraction in (0, 1]) of `n_saves` over the whole run.
     With a rest the window can lie after the vibration: the centre of gravity of a bed
     come back to rest, not of one riding its base at whatever phase the vibration ends.
-    The frequency, amplitude, phase and direction may be traced (a
-    traced direction is normalised; a concrete one must be a unit vector): the objective
-    is differentiable in each.
+    `harmonics` ``(sine, cosine)``, ``(H,)`` each (m): harmonics ``k = 2 .. H + 1`` of the
+    frequency added to the sinusoid along `direction` (:class:`WaveformBounds`; the scene's
+    Fourier waveform, :meth:`jaxballast.Scene.with_harmonics`). The frequency, amplitude,
+    phase, direction and harmonics may be traced (a traced direction is normalised; a
+    concrete one must be a unit vector): the objective is differentiable in each.
     Differentiable with ``jax.grad`` (checkpointed adjoint) and ``jax.jvp`` (pass
     ``adjoint=diffrax.ForwardMode()``), through the explicit scheme (default) or any
     `solver` :func:`jaxballast.solve` takes (e.g. ``jaxballast.Park()``). Returns
@@ -181,12 +292,35 @@ def compaction_objective(
     shaken = scene.with_motion(
         amplitude=amp, frequency=freq, phase=phases, t_start=t0, t_end=t0 + duration, ramp=ramp
     )
+    if harmonics is not None:
+        shaken = _with_waveform(shaken, rows, d, harmonics)
     sol = solve(shaken, state, duration + rest, dt, n_saves=n_saves, adjoint=adjoint, solver=solver)
     mass = scene.shapes.mass[: scene.n_grains]
     cog = jnp.sum(mass * sol.q[:, :, 1], axis=1) / jnp.sum(mass)  # (n_saves,) m
     k = max(1, int(round(window * n_saves)))
     start = jnp.sum(mass * state.q[:, 1]) / jnp.sum(mass)
     return jnp.mean(cog[-k:]) - start, sol
+
+
+def _with_waveform(scene: Scene, rows, direction, harmonics) -> Scene:
+    """`scene` with the harmonics ``k = 2 .. H + 1`` ``(sine, cosine)`` ``(H,)`` (m) of the
+    bodies `rows` along `direction` (the scene's harmonic ``k = 1`` is zero)."""
+    try:
+        sine, cosine = (jnp.asarray(c) for c in harmonics)
+    except (TypeError, ValueError):
+        sine = cosine = None
+    if sine is None or sine.ndim != 1 or sine.shape != cosine.shape or sine.shape[0] < 1:
+        raise ValueError(
+            "compaction_objective: harmonics must be (sine, cosine), two arrays (H,) of the "
+            f"same length H >= 1 (m); got {harmonics!r}"
+        )
+    axis = jnp.concatenate([jnp.asarray(direction, sine.dtype), jnp.zeros(1, sine.dtype)])
+
+    def table(c):  # (B, H + 1, 3)
+        per_k = jnp.concatenate([jnp.zeros(1, c.dtype), c])[:, None] * axis
+        return jnp.zeros((scene.n_boundaries,) + per_k.shape, c.dtype).at[rows].set(per_k)
+
+    return scene.with_harmonics(table(sine), table(cosine))
 
 
 def ensemble_objective(scene_b: Scene, state_b: State, frequency, amplitude, **kwargs):
@@ -211,7 +345,9 @@ class TuneStep:
     `grad_norm`, and which gradient that was, `source`: ``"ad"`` (automatic
     differentiation) or ``"fd"`` (the fallback: central differences at the check's step,
     when the automatic gradient failed the check; see :func:`gradient_check`); `agreement`
-    the check's ratio (NaN when not checked)."""
+    the check's ratio (NaN when not checked); `harmonics` (m): a waveform's
+    (:class:`WaveformBounds`) sine coefficients of harmonics ``k = 2 .. H + 1``, then their
+    cosine coefficients (empty for a sinusoid), its `peak_acceleration` the waveform's."""
 
     frequency: float
     amplitude: float
@@ -220,6 +356,7 @@ class TuneStep:
     grad_norm: float
     source: str = "ad"
     agreement: float = math.nan
+    harmonics: tuple[float, ...] = ()
 
 
 def forward_value_and_grad(value: Callable) -> Callable:
@@ -298,8 +435,8 @@ def start_points(bounds: TuneBounds, n: int) -> np.ndarray:
 
 def tune(
     objective: Callable,
-    bounds: TuneBounds,
-    start: tuple[float, float] | None,
+    bounds: TuneBounds | WaveformBounds,
+    start: tuple | None,
     *,
     n_iter: int = 20,
     starts: int = 0,
@@ -329,6 +466,14 @@ def tune(
     (``compaction_objective(..., adjoint=diffrax.ForwardMode())``). Both give the same
     gradient to round-off.
 
+    **Waveforms.** With :class:`WaveformBounds`, ``objective(frequency, amplitude, sine,
+    cosine)`` also takes the harmonics' coefficients ``(H,)`` each (m; e.g.
+    :func:`compaction_objective`'s `harmonics`), the optimiser moves all ``2 + 2H``
+    parameters, `start` may be ``(frequency, amplitude)`` (no harmonics) or ``(frequency,
+    amplitude, sine, cosine)``, and every :class:`TuneStep` holds its harmonics and the
+    waveform's peak acceleration. A global start samples the frequency and amplitude with
+    no harmonics.
+
     **Global start.** With `starts` ``= n >= 2``, the objective is first evaluated (values
     only) at the ``n x n`` points of :func:`start_points`, cell centres spread over the
     whole feasible set, and the iterations start from the best of them and `start` (which
@@ -347,33 +492,42 @@ def tune(
                          f"{starts!r}")  # fmt: skip
     if start is None and starts == 0:
         raise ValueError("tune: give a start (frequency, amplitude) or a global start (starts)")
+    waveform = isinstance(bounds, WaveformBounds)
+    if not (waveform or isinstance(bounds, TuneBounds)):
+        raise ValueError(f"tune: bounds must be a TuneBounds or a WaveformBounds; got {bounds!r}")
+    plain = bounds.base if waveform else bounds
     given = start is not None
     if given:  # checked before any work
-        f0, a0 = (float(x) for x in start)
-        if not (bounds.frequency[0] <= f0 <= bounds.frequency[1]):
-            raise ValueError(f"tune: the start frequency {f0:g} Hz is outside {bounds.frequency}")
-        top = float(bounds.amplitude_limit(f0))
-        if not (bounds.amplitude[0] <= a0 <= top):
+        if len(start) not in ((2, 4) if waveform else (2,)):
+            shape = (
+                "(frequency, amplitude[, sine, cosine])" if waveform else "(frequency, amplitude)"
+            )
+            raise ValueError(f"tune: start must be {shape}; got {start!r}")
+        f0, a0 = (float(x) for x in start[:2])
+        harmonics0 = tuple(start[2:])
+        if not (plain.frequency[0] <= f0 <= plain.frequency[1]):
+            raise ValueError(f"tune: the start frequency {f0:g} Hz is outside {plain.frequency}")
+        top = float(plain.amplitude_limit(f0))
+        if not (plain.amplitude[0] <= a0 <= top):
             raise ValueError(
-                f"tune: the start amplitude {a0:g} m is outside [{bounds.amplitude[0]:g}, "
+                f"tune: the start amplitude {a0:g} m is outside [{plain.amplitude[0]:g}, "
                 f"{top:g}] m (the bounds and the peak acceleration limit at the start frequency)"
             )
+        if waveform:  # the harmonics' bounds (raises naming them)
+            bounds.unbounded(f0, a0, *harmonics0)
     sampled = _global_start(objective, bounds, starts)
     if sampled:  # a given start is one more candidate
         if given:
-            value0 = float(objective(f0, a0))
-            sampled.append(
-                TuneStep(f0, a0, float(peak_acceleration(f0, a0)), value0, math.nan, "start")
-            )
+            params = _params(bounds, f0, a0, harmonics0)
+            sampled.append(_step(bounds, params, float(objective(*params)), math.nan, "start"))
         best = min(sampled, key=lambda s: s.value)
-        f0, a0 = best.frequency, best.amplitude
+        f0, a0, harmonics0 = best.frequency, best.amplitude, _split(best.harmonics)
     opt = optax.adam(0.3) if optimizer is None else optimizer
-    u = jnp.asarray(bounds.unbounded(f0, a0))
+    u = jnp.asarray(bounds.unbounded(f0, a0, *harmonics0))
     state = opt.init(u)
 
     def value(u):
-        nu, amp = bounds.point(u)
-        return objective(nu, amp)
+        return _value(objective, bounds, u)
 
     value_and_grad = (
         jax.value_and_grad(value) if mode == "reverse" else forward_value_and_grad(value)
@@ -381,16 +535,12 @@ def tune(
     path = []
     for k in range(n_iter):
         v, g = value_and_grad(u)
-        nu, amp = (float(x) for x in bounds.point(u))
         source, ratio = "ad", math.nan
         if check:
             ratio, fd = gradient_check(value, u, g, check_step)
             if not (math.isfinite(ratio) and abs(ratio - 1.0) <= tolerance):
                 g, source = fd, "fd"
-        step = TuneStep(
-            nu, amp, peak_acceleration(nu, amp), float(v), float(jnp.linalg.norm(g)), source,
-            ratio,
-        )  # fmt: skip
+        step = _step(bounds, bounds.point(u), float(v), float(jnp.linalg.norm(g)), source, ratio)
         if not (math.isfinite(step.value) and math.isfinite(step.grad_norm)):
             raise ValueError(
                 f"tune: iteration {k}: the objective or its gradient is not finite "
@@ -404,14 +554,51 @@ def tune(
     return Tuned(tuple(path), tuple(sampled), check)
 
 
-def _global_start(objective, bounds: TuneBounds, n: int) -> list[TuneStep]:
-    """The objective at the ``n x n`` :func:`start_points` (none for ``n = 0``)."""
+def _value(objective, bounds, u):
+    """The objective at the point of ``u``."""
+    return objective(*bounds.point(u))
+
+
+def _params(bounds, frequency: float, amplitude: float, harmonics: tuple = ()) -> tuple:
+    """The objective's arguments at a point: ``(frequency, amplitude)``, and for a waveform
+    its ``(sine, cosine)`` (default zeros)."""
+    if not isinstance(bounds, WaveformBounds):
+        return (frequency, amplitude)
+    zeros = np.zeros(bounds.harmonics)
+    sine, cosine = harmonics if harmonics else (zeros, zeros)
+    return (frequency, amplitude, jnp.asarray(sine, float), jnp.asarray(cosine, float))
+
+
+def _split(harmonics: tuple[float, ...]) -> tuple:
+    """A :class:`TuneStep`'s harmonics as ``(sine, cosine)`` (none for a sinusoid)."""
+    if not harmonics:
+        return ()
+    h = len(harmonics) // 2
+    return (np.asarray(harmonics[:h]), np.asarray(harmonics[h:]))
+
+
+def _step(bounds, params, value: float, grad_norm: float, source: str, ratio=math.nan):
+    """The :class:`TuneStep` of the objective's arguments `params` (:func:`_params`)."""
+    nu, amp = float(params[0]), float(params[1])
+    if isinstance(bounds, WaveformBounds):
+        coefficients = np.concatenate([np.asarray(params[2]), np.asarray(params[3])])
+        harmonics = tuple(float(x) for x in coefficients)
+        peak = bounds.peak_acceleration(*params)
+    else:
+        harmonics, peak = (), float(peak_acceleration(nu, amp))
+    return TuneStep(nu, amp, peak, value, grad_norm, source, ratio, harmonics)
+
+
+def _global_start(objective, bounds, n: int) -> list[TuneStep]:
+    """The objective at the ``n x n`` :func:`start_points` (none for ``n = 0``; a
+    waveform's harmonics zero)."""
     out = []
-    for nu, amp in start_points(bounds, n) if n else ():
-        value = float(objective(float(nu), float(amp)))
+    plain = bounds.base if isinstance(bounds, WaveformBounds) else bounds
+    for nu, amp in start_points(plain, n) if n else ():
+        params = _params(bounds, float(nu), float(amp))
+        value = float(objective(*params))
         if not math.isfinite(value):
             raise ValueError(f"tune: the objective at the start point ({nu:g} Hz, {amp:g} m) is "
                              f"not finite ({value}); shorten the horizon")  # fmt: skip
-        out.append(TuneStep(float(nu), float(amp), float(peak_acceleration(nu, amp)), value,
-                            math.nan, "start"))  # fmt: skip
+        out.append(_step(bounds, params, value, math.nan, "start"))
     return out

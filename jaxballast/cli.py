@@ -275,9 +275,11 @@ def run_tune(args: argparse.Namespace) -> int:
         return _refuse(problem, "tune")
 
     def log(k, step):
+        coefficients = ", ".join(f"{x:.4g}" for x in step.harmonics)
+        wave = f" harmonics=[{coefficients}] m" if step.harmonics else ""
         print(f"iteration {k}: frequency={step.frequency:.4g} Hz amplitude={step.amplitude:.4g} "
-              f"m peak_acceleration={step.peak_acceleration:.3g} objective={step.value:.6g} m "
-              f"|grad|={step.grad_norm:.3g} ({step.source}, check {step.agreement:.3g})",
+              f"m{wave} peak_acceleration={step.peak_acceleration:.3g} objective={step.value:.6g}"
+              f" m |grad|={step.grad_norm:.3g} ({step.source}, check {step.agreement:.3g})",
               flush=True)  # fmt: skip
 
     with jax.enable_x64(True):
@@ -301,7 +303,12 @@ def run_tune(args: argparse.Namespace) -> int:
 
         text = json.dumps(_json_safe(doc), indent=2).encode()
         atomic_write(folder / "tune.json", lambda f: f.write(text), False)
-        columns = {k: np.array([p[k] for p in path], float) for k in path[0] if k != "source"}
+        skip = ("source", "harmonics")
+        columns = {k: np.array([p[k] for p in path], float) for k in path[0] if k not in skip}
+        h = len(path[0]["harmonics"]) // 2  # a waveform's: sine_k, then cosine_k columns
+        for j in range(2 * h):
+            name = f"{'sine' if j < h else 'cosine'}_{j % h + 2}"
+            columns[name] = np.array([p["harmonics"][j] for p in path], float)
         columns["fd_gradient"] = np.array([float(p["source"] == "fd") for p in path])
         save_series(folder / "tune.csv", dict(iteration=np.arange(len(path), dtype=float),
                                                 **columns))  # fmt: skip

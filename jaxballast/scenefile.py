@@ -75,6 +75,8 @@ bad value is an error naming its key and the allowed range.
     # iterations = 8
     # starts = 3                      # a global start: 3 x 3 points first, the best one kept
     # rest = 0.05                     # s after the vibration: the window measures the bed at rest
+    # harmonics = 2                   # also tune a waveform: harmonics 2 and 3 of the frequency
+    # harmonic_ratio = 0.5            # each coefficient at most this x the amplitude (needs ramp)
 
     [output]
     n_saves = 50
@@ -109,6 +111,7 @@ from ._tune import (
     TUNE_MODES,
     TuneBounds,
     Tuned,
+    WaveformBounds,
     compaction_objective,
     ensemble_objective,
     valid_starts,
@@ -207,7 +210,12 @@ class TuneSpec:
     (0, or an integer >= 2): a global start of ``starts x starts`` points over the feasible
     set, the iterations starting from the best (:func:`jaxballast.tune`). `rest` (s, >= 0):
     the objective's horizon goes on that long after the vibration, so that its window can
-    measure the bed come back to rest (:func:`jaxballast.compaction_objective`)."""
+    measure the bed come back to rest (:func:`jaxballast.compaction_objective`).
+    `harmonics` (an integer in [0, 16]; 0: a sinusoid): also tune a waveform's sine and
+    cosine coefficients of harmonics ``k = 2 .. harmonics + 1`` of the frequency, each at
+    most `harmonic_ratio` (in (0, 1]) times the amplitude, the whole waveform within the
+    peak acceleration limit (:class:`~jaxballast.WaveformBounds`); it needs ``ramp > 0``
+    (a cosine term would otherwise move the boundary by a jump when the vibration starts)."""
 
     bounds: TuneBounds
     start: tuple[float, float] | None = None
@@ -223,11 +231,19 @@ class TuneSpec:
     seeds: tuple[int, ...] | None = None
     starts: int = 0
     rest: float = 0.0
+    harmonics: int = 0
+    harmonic_ratio: float = 0.5
+
+    def tuned_bounds(self) -> TuneBounds | WaveformBounds:
+        """What :func:`jaxballast.tune` takes: the bounds, or the waveform's."""
+        if not self.harmonics:
+            return self.bounds
+        return WaveformBounds(self.bounds, self.harmonics, self.harmonic_ratio)
 
 
 _TUNE = {"frequency", "amplitude", "max_peak_acceleration", "start", "duration", "ramp",
          "iterations", "learning_rate", "window", "n_saves", "check", "check_step",
-         "mode", "seeds", "starts", "rest"}  # fmt: skip
+         "mode", "seeds", "starts", "rest", "harmonics", "harmonic_ratio"}  # fmt: skip
 
 
 def _tune_spec(table, where: str) -> TuneSpec:
@@ -287,11 +303,26 @@ def _tune_spec(table, where: str) -> TuneSpec:
     ok = isinstance(rest, (int, float)) and not isinstance(rest, bool) and math.isfinite(rest)
     if not (ok and rest >= 0):
         raise SceneFileError(f"{where}: [tune] rest must be a number >= 0 (s); got {rest!r}")
+    harmonics = table.get("harmonics", 0)
+    if not (isinstance(harmonics, int) and not isinstance(harmonics, bool)
+            and 0 <= harmonics <= 16):  # fmt: skip
+        raise SceneFileError(
+            f"{where}: [tune] harmonics must be an integer in [0, 16]; got {harmonics!r}"
+        )
+    ratio = table.get("harmonic_ratio", 0.5)
+    ok = isinstance(ratio, (int, float)) and not isinstance(ratio, bool) and math.isfinite(ratio)
+    if not (ok and 0 < ratio <= 1):
+        raise SceneFileError(f"{where}: [tune] harmonic_ratio must be in (0, 1]; got {ratio!r}")
+    if harmonics and not ramp > 0:
+        raise SceneFileError(
+            f"{where}: [tune] harmonics need ramp > 0 (s): a cosine term would otherwise move "
+            "the boundary by a jump when the vibration starts"
+        )
     return TuneSpec(
         bounds, start, float(table.get("duration", 0.3)), float(ramp),
         table.get("iterations", 10), float(table.get("learning_rate", 0.3)), float(window),
         table.get("n_saves", 20), check, float(table.get("check_step", 0.05)), mode, seeds,
-        starts, float(rest),
+        starts, float(rest), harmonics, float(ratio),
     )  # fmt: skip
 
 
@@ -782,17 +813,21 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
     )  # fmt: skip
     if spec.seeds is None:
 
-        def objective(frequency, amplitude):
-            return compaction_objective(scene, state, frequency, amplitude, **kwargs)[0]
+        def mean(frequency, amplitude, **extra):
+            return compaction_objective(scene, state, frequency, amplitude, **kwargs, **extra)[0]
 
     else:
         scene_b, state_b = stack_members([b[0] for b in beds], [b[1] for b in beds])
 
-        def objective(frequency, amplitude):
-            return ensemble_objective(scene_b, state_b, frequency, amplitude, **kwargs)[0]
+        def mean(frequency, amplitude, **extra):
+            return ensemble_objective(scene_b, state_b, frequency, amplitude, **kwargs,
+                                      **extra)[0]  # fmt: skip
+
+    def objective(frequency, amplitude, *harmonics):  # (sine, cosine) for a waveform
+        return mean(frequency, amplitude, **(dict(harmonics=harmonics) if harmonics else {}))
 
     tuned = _tune_vibration(
-        objective, spec.bounds, start, n_iter=spec.iterations,
+        objective, spec.tuned_bounds(), start, n_iter=spec.iterations,
         optimizer=optax.adam(spec.learning_rate), log=log, check=spec.check,
         check_step=spec.check_step, mode=spec.mode, starts=spec.starts,
     )  # fmt: skip

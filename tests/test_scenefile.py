@@ -238,9 +238,11 @@ def test_the_tune_command_tunes_the_first_compaction_within_its_limits(tmp_path,
     doc = _doc(TINY)
     doc["tune"] = {"frequency": [20.0, 50.0], "amplitude": [0.0001, 0.001],
                    "max_peak_acceleration": 3.0, "duration": 0.05, "iterations": 2,
-                   "n_saves": 10, "mode": "forward", "seeds": [1, 2]}  # fmt: skip
-    # forward mode over an ensemble of two beds (the file's seed 1 and seed 2); jb.tune's
-    # own tests take reverse mode and single beds
+                   "n_saves": 10, "mode": "forward", "seeds": [1, 2], "harmonics": 1,
+                   "ramp": 0.01}  # fmt: skip
+    # forward mode over an ensemble of two beds (the file's seed 1 and seed 2), a waveform of
+    # the frequency and its second harmonic (four parameters); jb.tune's own tests take
+    # reverse mode and single beds
     path = tmp_path / "tune.toml"
     path.write_text(_toml(doc))
     out = tmp_path / "tuned"
@@ -253,9 +255,14 @@ def test_the_tune_command_tunes_the_first_compaction_within_its_limits(tmp_path,
     assert first["frequency"] == pytest.approx(35.0) and first["amplitude"] == pytest.approx(5e-4)
     for step in result["path"]:
         assert step["peak_acceleration"] <= 3.0 + 1e-9 and np.isfinite(step["value"])
+        assert len(step["harmonics"]) == 2  # the sine and the cosine of harmonic 2 (m)
+    assert result["path"][0]["harmonics"] == [0.0, 0.0]  # from the plain sinusoid
+    assert result["path"][1]["harmonics"] != [0.0, 0.0]  # the step moved them
     assert result["best"]["value"] == min(s["value"] for s in result["path"])
     table = jb.load_series(out / "tune.csv")
     np.testing.assert_array_equal(table["iteration"], [0.0, 1.0])
+    np.testing.assert_array_equal(table["sine_2"], [s["harmonics"][0] for s in result["path"]])
+    np.testing.assert_array_equal(table["cosine_2"], [s["harmonics"][1] for s in result["path"]])
     assert (out / "tune.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "iteration 1:" in capsys.readouterr().out
     # a file without [tune] and a bad [tune] are refused before any work (exit 2)
@@ -263,6 +270,11 @@ def test_the_tune_command_tunes_the_first_compaction_within_its_limits(tmp_path,
     plain.write_text(TINY)
     assert cli.main(["tune", str(plain), "--out", str(tmp_path / "x")]) == 2
     assert "no [tune] table" in capsys.readouterr().err
+    doc["tune"]["ramp"] = 0.0  # a waveform without a ramp: a jump at the start
+    path.write_text(_toml(doc))
+    assert cli.main(["tune", str(path), "--out", str(tmp_path / "y")]) == 2
+    assert "harmonics need ramp > 0" in capsys.readouterr().err
+    doc["tune"]["ramp"] = 0.01
     doc["tune"]["window"] = 2.0
     path.write_text(_toml(doc))
     assert cli.main(["tune", str(path), "--out", str(tmp_path / "y")]) == 2

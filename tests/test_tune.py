@@ -385,3 +385,89 @@ def test_the_ensemble_objectives_gradient_is_the_mean_of_the_members_gradients(b
             )
         )
     assert float(grad) == pytest.approx(np.mean(each), rel=1e-9)
+
+
+def test_a_waveforms_bounds_keep_every_point_within_the_machines_limits(rng):
+    """Random unbounded parameters: the fundamental within its bounds, each harmonic
+    coefficient within `max_ratio` x the amplitude and its share of the acceleration the
+    fundamental leaves, and the whole waveform's peak acceleration within the limit, by the
+    bounds' sampling and by an independent one 16 times finer; points near the limit are
+    reached; `unbounded` inverts `point`."""
+    base = jb.TuneBounds((20.0, 50.0), (1e-4, 1e-3), 3.0)
+    bounds = jb.WaveformBounds(base, harmonics=3, max_ratio=0.5)
+    tau = np.linspace(0.0, 1.0, 16 * bounds.n_samples, endpoint=False)  # periods
+    peaks = []
+    for _ in range(200):
+        u = rng.normal(0.0, 2.0, bounds.size)
+        f, a, s, c = (np.asarray(x) for x in bounds.point(jnp.asarray(u)))
+        assert base.frequency[0] <= f <= base.frequency[1]
+        assert base.amplitude[0] <= a <= float(base.amplitude_limit(f)) * (1 + 1e-12)
+        assert np.all(np.abs(s) <= 0.5 * a) and np.all(np.abs(c) <= 0.5 * a)
+        w, k, phase = 2 * math.pi * f, np.arange(2, 5)[:, None], 2 * math.pi * tau
+        left = 3.0 * 9.81 - a * w**2  # m/s^2 the fundamental leaves
+        assert np.sum(k[:, 0] ** 2 * w**2 * (np.abs(s) + np.abs(c))) <= left * (1 + 1e-9)
+        wave = s[:, None] * np.sin(k * phase) + c[:, None] * np.cos(k * phase)
+        x2 = -(w**2) * (a * np.sin(phase) + np.sum(k**2 * wave, axis=0))  # m/s^2
+        peak = bounds.peak_acceleration(f, a, s, c)
+        assert peak <= 3.0 * (1 + 1e-9) and np.max(np.abs(x2)) / 9.81 <= 3.0 * (1 + 1e-9)
+        assert peak == pytest.approx(np.max(np.abs(x2)) / 9.81, rel=2e-3)
+        peaks.append(peak)
+        np.testing.assert_allclose(bounds.unbounded(float(f), float(a), s, c), u, rtol=1e-6,
+                                   atol=1e-6)  # fmt: skip
+    assert max(peaks) > 2.7  # within a tenth of the limit
+    with pytest.raises(ValueError, match="harmonics must be an integer in"):
+        jb.WaveformBounds(base, harmonics=0)
+    with pytest.raises(ValueError, match="max_ratio must be in"):
+        jb.WaveformBounds(base, max_ratio=1.5)
+    with pytest.raises(ValueError, match="sine coefficient must be below its cap"):
+        bounds.unbounded(30.0, 5e-4, [3e-4, 0.0, 0.0], None)
+
+
+def test_tune_moves_a_waveforms_harmonics_to_the_optimum_within_the_limit():
+    """An analytic objective of a waveform whose optimum is inside the feasible set: adam
+    over the 2 + 2H parameters reaches it, every iterate within the limits, the harmonics
+    recorded in each step."""
+    bounds = jb.WaveformBounds(jb.TuneBounds((20.0, 50.0), (1e-4, 1e-3), 3.0), harmonics=1)
+    target = np.array([30.0, 4e-4, 3e-5, -2e-5])  # within the caps
+
+    def objective(f, a, s, c):
+        return ((f - target[0]) / 10) ** 2 + ((a - target[1]) / 1e-4) ** 2 + (
+            (s[0] - target[2]) / 1e-4) ** 2 + ((c[0] - target[3]) / 1e-4) ** 2  # fmt: skip
+
+    tuned = jb.tune(objective, bounds, (40.0, 3e-4), n_iter=150,
+                    optimizer=optax.adam(0.05))  # fmt: skip
+    best = tuned.best
+    assert len(best.harmonics) == 2 and tuned.path[0].harmonics == (0.0, 0.0)
+    np.testing.assert_allclose([best.frequency, best.amplitude, *best.harmonics], target,
+                               rtol=2e-2, atol=2e-6)  # fmt: skip
+    for step in tuned.path:
+        assert step.peak_acceleration <= 3.0 * (1 + 1e-9)
+    with pytest.raises(ValueError, match="start must be"):
+        jb.tune(objective, bounds, (40.0, 3e-4, [0.0]), n_iter=1)
+
+
+def test_the_objective_adds_a_waveforms_harmonics_along_its_direction(bed):
+    """``harmonics=(sine, cosine)`` is the scene's Fourier waveform with harmonics ``k = 2,
+    3`` of the vibrating body along the direction (``k = 1`` zero), set by hand here; and it
+    changes the objective."""
+    scene, state = bed
+    theta = 1.2  # rad from the horizontal
+    d = np.array([math.cos(theta), math.sin(theta)])
+    kw = dict(duration=DURATION, dt=DT, n_saves=10, direction=d, ramp=0.01)
+    sine, cosine = np.array([1e-4, -5e-5]), np.array([3e-5, 2e-5])  # m
+    value = jb.compaction_objective(scene, state, 35.0, 5e-4, harmonics=(sine, cosine), **kw)[0]
+    moved = scene.with_harmonics(_rows(scene.n_boundaries, sine, d),
+                                 _rows(scene.n_boundaries, cosine, d))  # fmt: skip
+    by_hand = jb.compaction_objective(moved, state, 35.0, 5e-4, **kw)[0]
+    assert float(value) == pytest.approx(float(by_hand), abs=1e-15)
+    plain = jb.compaction_objective(scene, state, 35.0, 5e-4, **kw)[0]
+    assert abs(float(value) - float(plain)) > 1e-7
+    with pytest.raises(ValueError, match="harmonics must be"):
+        jb.compaction_objective(scene, state, 35.0, 5e-4, harmonics=(sine, cosine[:1]), **kw)
+
+
+def _rows(n_bodies, c, d):
+    """Harmonics k = 1, 2, 3 of body 0 along ``d``: ``(B, 3, 3)``, k = 1 zero."""
+    out = np.zeros((n_bodies, 3, 3))
+    out[0, 1:, :2] = c[:, None] * d
+    return out
