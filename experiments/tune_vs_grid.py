@@ -2,7 +2,7 @@
 
     python experiments/tune_vs_grid.py [--grains 12] [--train 4] [--held-out 4]
         [--horizon 0.05] [--grid 5] [--iterations 8] [--starts 0] [--no-check]
-        [--rest 0] [--ramp 0] [--first-seed 0]
+        [--rest 0] [--ramp 0] [--first-seed 0] [--harmonics 0]
         [--out experiments/results/tune_vs_grid]
 
 Beds of ``--grains`` grains (seeds ``--first-seed`` on: the first ``--train`` to tune on,
@@ -18,7 +18,9 @@ more compaction), within frequency 20-50 Hz, amplitude 0.1-1 mm and peak acceler
   gradient check (:func:`jaxballast.gradient_check`, steps on differences when the gradient
   fails it; ``--no-check``: without), ``--iterations`` iterations; with ``--starts n``, a
   global start of ``n x n`` points over the feasible set first; the best point seen is the
-  tuned point.
+  tuned point. With ``--harmonics H`` (needs ``--ramp``), the tuning also moves a
+  waveform's harmonics ``k = 2 .. H + 1`` (:class:`jaxballast.WaveformBounds`, the whole
+  waveform within the acceleration limit); the grid stays a grid of sinusoids.
 
 Both points are then evaluated on the held-out beds. Reported: each point's training and
 held-out objective, the held-out beds' seed-to-seed spread at the grid optimum (the standard
@@ -78,8 +80,11 @@ def main():
         action="store_true",
         help="step on the forward-mode gradient without the difference check",
     )
+    ap.add_argument("--harmonics", type=int, default=0, help="tune a waveform's harmonics too")
     ap.add_argument("--out", type=pathlib.Path, default=RESULTS / "tune_vs_grid")
     args = ap.parse_args()
+    if args.harmonics and args.ramp <= 0:
+        ap.error("--harmonics needs --ramp > 0 (a cosine term would move the base by a jump)")
     if min(args.grains, args.train, args.held_out, args.grid, args.iterations) < 1:
         ap.error("--grains, --train, --held-out, --grid and --iterations must be >= 1")
     if args.starts == 1 or args.starts < 0:
@@ -97,8 +102,9 @@ def main():
     kw = dict(duration=args.horizon, dt=DT, n_saves=20, rest=args.rest, ramp=args.ramp)
     forward = dict(kw, adjoint=diffrax.ForwardMode())
 
-    def mean_on(batch, f, a, **extra):
-        return jb.ensemble_objective(*batch, f, a, **(extra or kw))
+    def mean_on(batch, f, a, *harmonics, **extra):
+        wave = dict(harmonics=tuple(harmonics)) if harmonics else {}
+        return jb.ensemble_objective(*batch, f, a, **(extra or kw), **wave)
 
     # the grid
     t = time.perf_counter()
@@ -112,8 +118,9 @@ def main():
     # the tuning (forward mode, checked against differences)
     t = time.perf_counter()
     start = (0.5 * sum(BOUNDS.frequency), 0.5 * sum(BOUNDS.amplitude))
+    bounds = jb.WaveformBounds(BOUNDS, args.harmonics) if args.harmonics else BOUNDS
     tuned = jb.tune(
-        lambda f, a: mean_on(train_b, f, a, **forward)[0], BOUNDS, start,
+        lambda f, a, *h: mean_on(train_b, f, a, *h, **forward)[0], bounds, start,
         n_iter=args.iterations, mode="forward", check=not args.no_check, starts=args.starts,
         log=lambda k, s: print(f"  iteration {k}: {s.frequency:.4g} Hz {s.amplitude:.4g} m "
                                f"J={s.value:.5g} ({s.source}, check {s.agreement:.3g})",
@@ -123,7 +130,9 @@ def main():
     best = tuned.best
     # judged on the held-out beds
     held_grid = np.asarray(mean_on(held_b, f_g, a_g)[1])
-    held_tuned = np.asarray(mean_on(held_b, best.frequency, best.amplitude)[1])
+    h = len(best.harmonics) // 2
+    wave = (np.asarray(best.harmonics[:h]), np.asarray(best.harmonics[h:])) if h else ()
+    held_tuned = np.asarray(mean_on(held_b, best.frequency, best.amplitude, *wave)[1])
     sem = float(np.std(held_grid, ddof=1) / math.sqrt(len(held_grid)))
     fd_sources = sum(s.source == "fd" for s in tuned.path)
     result = dict(
@@ -132,7 +141,8 @@ def main():
         bounds=dict(frequency=BOUNDS.frequency, amplitude=BOUNDS.amplitude, max_gamma=3.0),
         grid=dict(point=(f_g, a_g), train=v_g, held_out=float(held_grid.mean()),
                   held_out_sem=sem, evaluations=len(grid), wall_s=round(grid_wall, 1)),
-        tuned=dict(point=(best.frequency, best.amplitude), train=best.value,
+        tuned=dict(point=(best.frequency, best.amplitude), harmonics=best.harmonics,
+                   peak_acceleration=best.peak_acceleration, train=best.value,
                    held_out=float(held_tuned.mean()), evaluations=tuned.evaluations,
                    fd_steps=fd_sources, wall_s=round(tune_wall, 1), starts=args.starts,
                    checked=not args.no_check, iterations=args.iterations),
