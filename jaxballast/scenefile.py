@@ -128,6 +128,7 @@ from .scenes import (
     compact,
     fill,
     fill_in_lifts,
+    fill_members,
     fill_scene,
     load_sleeper,
     prism_measure,
@@ -767,12 +768,17 @@ def _headline(out, summary: dict) -> dict:
     )  # fmt: skip
 
 
-def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[StageResult, Tuned]:
+def tune(
+    scene_file: SceneFile, progress: bool = False, log=None
+) -> tuple[StageResult | None, Tuned]:
     """``jaxballast tune``: run the file's fill stage, then tune the vibration of its first
     compaction (its bodies and direction; a vertical base without one) on the settled bed
     with :func:`jaxballast.tune` as its ``[tune]`` table says (over one bed per seed of its
-    `seeds`, averaged, when it gives them). ``log(k, step)`` after each
-    iteration. Returns the fill's :class:`StageResult` and the :class:`~jaxballast.Tuned`."""
+    `seeds`, averaged, when it gives them: for a box, the beds are poured by
+    :func:`jaxballast.scenes.fill_members` with the fill stage's settings, into the first
+    seed's box, one compiled program for all). ``log(k, step)`` after each iteration.
+    Returns the fill's :class:`StageResult` (None for a box's seeds: the members are no
+    stage of the file) and the :class:`~jaxballast.Tuned`."""
     import diffrax
     import optax
 
@@ -781,18 +787,24 @@ def tune(scene_file: SceneFile, progress: bool = False, log=None) -> tuple[Stage
         raise SceneFileError("the scene file has no [tune] table (what to tune and its bounds)")
     first = scene_file.stages[0]
     only_fill = dataclasses.replace(scene_file, stages=(first,))
-    filled = run(only_fill, progress=progress)[0]
-    scene, state = filled.run.scene, filled.run.final
-    own = scene_file.bed.seed
-    filled_by_seed = {own: (scene, state)}
-    for seed in spec.seeds or ():  # an ensemble: one bed per seed (the file's own reused)
-        if seed not in filled_by_seed:
-            bed = dataclasses.replace(scene_file.bed, seed=seed)
-            if isinstance(bed, FillSpec):  # the box of the file's own bed: members share it
-                bed = bed.in_box(scene.container)
-            member = run(dataclasses.replace(only_fill, bed=bed), progress=progress)[0].run
-            filled_by_seed[seed] = (member.scene, member.final)
-    beds = [filled_by_seed[seed] for seed in (spec.seeds or (own,))]
+    if spec.seeds is not None and isinstance(scene_file.bed, FillSpec):
+        filled = None  # the members, in one box, with one buffer size and vertex width
+        beds = list(zip(*fill_members(
+            scene_file.bed, spec.seeds, scene_file.params, t_max=first.t_max,
+            settle_speed=first.settle_speed, accuracy=first.accuracy, n_saves=0,
+            progress=progress,
+        ), strict=True))  # fmt: skip
+    else:
+        filled = run(only_fill, progress=progress)[0]
+        own = scene_file.bed.seed
+        filled_by_seed = {own: (filled.run.scene, filled.run.final)}
+        for seed in spec.seeds or ():  # a prism's ensemble: one bed per seed, each its own
+            if seed not in filled_by_seed:
+                bed = dataclasses.replace(scene_file.bed, seed=seed)
+                member = run(dataclasses.replace(only_fill, bed=bed), progress=progress)[0].run
+                filled_by_seed[seed] = (member.scene, member.final)
+        beds = [filled_by_seed[seed] for seed in (spec.seeds or (own,))]
+    scene, state = beds[0]
     compaction = next((s for s in scene_file.stages if isinstance(s, CompactStage)), None)
     bodies, direction = (0,), (0.0, 1.0)
     start = spec.start
