@@ -149,7 +149,8 @@ class WaveformBounds:
         if not (isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 16):
             raise ValueError(f"WaveformBounds.harmonics must be an integer in [1, 16]; got {h!r}")
         r = self.max_ratio
-        if not (isinstance(r, (int, float)) and math.isfinite(r) and 0 < r <= 1):
+        number = isinstance(r, (int, float)) and not isinstance(r, bool)
+        if not (number and math.isfinite(r) and 0 < r <= 1):
             raise ValueError(f"WaveformBounds.max_ratio must be in (0, 1]; got {r!r}")
         n = self.n_samples
         if not (isinstance(n, int) and n >= 8 * (h + 1)):

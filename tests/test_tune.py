@@ -417,8 +417,9 @@ def test_a_waveforms_bounds_keep_every_point_within_the_machines_limits(rng):
     assert max(peaks) > 2.7  # within a tenth of the limit
     with pytest.raises(ValueError, match="harmonics must be an integer in"):
         jb.WaveformBounds(base, harmonics=0)
-    with pytest.raises(ValueError, match="max_ratio must be in"):
-        jb.WaveformBounds(base, max_ratio=1.5)
+    for ratio in (1.5, 0.0, True, float("nan")):
+        with pytest.raises(ValueError, match="max_ratio must be in"):
+            jb.WaveformBounds(base, max_ratio=ratio)
     with pytest.raises(ValueError, match="sine coefficient must be below its cap"):
         bounds.unbounded(30.0, 5e-4, [3e-4, 0.0, 0.0], None)
 
