@@ -322,7 +322,10 @@ def plot_tuning(path, bounds=None, fig: Figure | None = None, starts=()) -> Figu
         top = min(s.value for s in starts)
         ax1.axhline(1e3 * top, color="grey", ls=":", lw=1, label="best start point")
         ax1.legend(fontsize=8)
-    ax1.xaxis.set_major_locator(MaxNLocator(integer=True))
+    if len(values) <= 10:  # a tick per iteration (one iteration: one tick, not fractions)
+        ax1.set_xticks(np.arange(len(values)))
+    else:
+        ax1.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax1.set_xlabel("iteration")
     ax1.set_ylabel("objective: change of COG height (mm)")
     if starts:

@@ -192,5 +192,6 @@ ax.scatter([s.frequency for s in tuned.starts], [1e3 * s.amplitude for s in tune
            facecolors="none", edgecolors="k", marker="D", s=50, label="start points")  # fmt: skip
 ax.legend(fontsize=8)
 fig.colorbar(points, ax=ax, label="grid J (mm)")
+fig.tight_layout()  # again, with the colour bar
 viz.save(fig, OUT / "tuning.png", overwrite=True)
 plt.close(fig)
