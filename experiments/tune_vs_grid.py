@@ -130,9 +130,7 @@ def main():
     best = tuned.best
     # judged on the held-out beds
     held_grid = np.asarray(mean_on(held_b, f_g, a_g)[1])
-    h = len(best.harmonics) // 2
-    wave = (np.asarray(best.harmonics[:h]), np.asarray(best.harmonics[h:])) if h else ()
-    held_tuned = np.asarray(mean_on(held_b, best.frequency, best.amplitude, *wave)[1])
+    held_tuned = np.asarray(mean_on(held_b, best.frequency, best.amplitude, *best.coefficients)[1])
     sem = float(np.std(held_grid, ddof=1) / math.sqrt(len(held_grid)))
     fd_sources = sum(s.source == "fd" for s in tuned.path)
     result = dict(

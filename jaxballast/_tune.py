@@ -359,6 +359,14 @@ class TuneStep:
     agreement: float = math.nan
     harmonics: tuple[float, ...] = ()
 
+    @property
+    def coefficients(self) -> tuple:
+        """The harmonics as ``(sine, cosine)``, arrays ``(H,)`` (m); ``()`` for a sinusoid."""
+        if not self.harmonics:
+            return ()
+        h = len(self.harmonics) // 2
+        return (np.asarray(self.harmonics[:h]), np.asarray(self.harmonics[h:]))
+
 
 def forward_value_and_grad(value: Callable) -> Callable:
     """``u -> (value(u), grad value(u))`` by forward mode: the ``jax.jvp`` along each unit
@@ -522,13 +530,13 @@ def tune(
             params = _params(bounds, f0, a0, harmonics0)
             sampled.append(_step(bounds, params, float(objective(*params)), math.nan, "start"))
         best = min(sampled, key=lambda s: s.value)
-        f0, a0, harmonics0 = best.frequency, best.amplitude, _split(best.harmonics)
+        f0, a0, harmonics0 = best.frequency, best.amplitude, best.coefficients
     opt = optax.adam(0.3) if optimizer is None else optimizer
     u = jnp.asarray(bounds.unbounded(f0, a0, *harmonics0))
     state = opt.init(u)
 
     def value(u):
-        return _value(objective, bounds, u)
+        return objective(*bounds.point(u))
 
     value_and_grad = (
         jax.value_and_grad(value) if mode == "reverse" else forward_value_and_grad(value)
@@ -555,11 +563,6 @@ def tune(
     return Tuned(tuple(path), tuple(sampled), check)
 
 
-def _value(objective, bounds, u):
-    """The objective at the point of ``u``."""
-    return objective(*bounds.point(u))
-
-
 def _params(bounds, frequency: float, amplitude: float, harmonics: tuple = ()) -> tuple:
     """The objective's arguments at a point: ``(frequency, amplitude)``, and for a waveform
     its ``(sine, cosine)`` (default zeros)."""
@@ -568,14 +571,6 @@ def _params(bounds, frequency: float, amplitude: float, harmonics: tuple = ()) -
     zeros = np.zeros(bounds.harmonics)
     sine, cosine = harmonics if harmonics else (zeros, zeros)
     return (frequency, amplitude, jnp.asarray(sine, float), jnp.asarray(cosine, float))
-
-
-def _split(harmonics: tuple[float, ...]) -> tuple:
-    """A :class:`TuneStep`'s harmonics as ``(sine, cosine)`` (none for a sinusoid)."""
-    if not harmonics:
-        return ()
-    h = len(harmonics) // 2
-    return (np.asarray(harmonics[:h]), np.asarray(harmonics[h:]))
 
 
 def _step(bounds, params, value: float, grad_norm: float, source: str, ratio=math.nan):

@@ -824,19 +824,13 @@ def tune(
         adjoint=diffrax.ForwardMode() if spec.mode == "forward" else None,
     )  # fmt: skip
     if spec.seeds is None:
-
-        def mean(frequency, amplitude, **extra):
-            return compaction_objective(scene, state, frequency, amplitude, **kwargs, **extra)[0]
-
+        of, on = compaction_objective, (scene, state)
     else:
-        scene_b, state_b = stack_members([b[0] for b in beds], [b[1] for b in beds])
-
-        def mean(frequency, amplitude, **extra):
-            return ensemble_objective(scene_b, state_b, frequency, amplitude, **kwargs,
-                                      **extra)[0]  # fmt: skip
+        of, on = ensemble_objective, stack_members([b[0] for b in beds], [b[1] for b in beds])
 
     def objective(frequency, amplitude, *harmonics):  # (sine, cosine) for a waveform
-        return mean(frequency, amplitude, **(dict(harmonics=harmonics) if harmonics else {}))
+        wave = dict(harmonics=harmonics) if harmonics else {}
+        return of(*on, frequency, amplitude, **kwargs, **wave)[0]
 
     tuned = _tune_vibration(
         objective, spec.tuned_bounds(), start, n_iter=spec.iterations,

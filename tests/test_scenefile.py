@@ -275,6 +275,17 @@ def test_the_tune_command_tunes_the_first_compaction_within_its_limits(tmp_path,
     assert cli.main(["tune", str(path), "--out", str(tmp_path / "y")]) == 2
     assert "harmonics need ramp > 0" in capsys.readouterr().err
     doc["tune"]["ramp"] = 0.01
+    saved = dict(doc["tune"])
+    wrong = (("harmonics", -1, "harmonics must be an integer in [0, 16]"),
+             ("harmonics", 1.5, "harmonics must be an integer in [0, 16]"),
+             ("harmonic_ratio", 0.0, "harmonic_ratio must be in (0, 1]"),
+             ("harmonic_ratio", 2.0, "harmonic_ratio must be in (0, 1]"))  # fmt: skip
+    for key, bad, message in wrong:
+        doc["tune"] = dict(saved, **{key: bad})
+        path.write_text(_toml(doc))
+        assert cli.main(["tune", str(path), "--out", str(tmp_path / "y")]) == 2
+        assert message in capsys.readouterr().err
+    doc["tune"] = saved
     doc["tune"]["window"] = 2.0
     path.write_text(_toml(doc))
     assert cli.main(["tune", str(path), "--out", str(tmp_path / "y")]) == 2

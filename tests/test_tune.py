@@ -445,6 +445,10 @@ def test_tune_moves_a_waveforms_harmonics_to_the_optimum_within_the_limit():
         assert step.peak_acceleration <= 3.0 * (1 + 1e-9)
     with pytest.raises(ValueError, match="start must be"):
         jb.tune(objective, bounds, (40.0, 3e-4, [0.0]), n_iter=1)
+    with pytest.raises(ValueError, match="bounds must be a TuneBounds or a WaveformBounds"):
+        jb.tune(objective, (20.0, 50.0), (40.0, 3e-4), n_iter=1)
+    with pytest.raises(ValueError, match="cosine coefficient must be below its cap"):
+        jb.tune(objective, bounds, (40.0, 3e-4, [0.0], [1e-3]), n_iter=1)
 
 
 def test_the_objective_adds_a_waveforms_harmonics_along_its_direction(bed):
