@@ -18,6 +18,8 @@ import functools
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
+from jaxtyping import Array
 
 #: XLA options of the programs run once per state (see the module docstring).
 ONE_SHOT_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
@@ -57,3 +59,18 @@ def one_shot_jit(fun=None, **kwargs):
         return functools.partial(one_shot_jit, **kwargs)
     cheap = jax.jit(fun, compiler_options=ONE_SHOT_OPTIONS, **kwargs)
     return _dispatch(fun, jax.jit(fun, **kwargs), cheap)
+
+
+def computed_once(x: Array) -> Array:
+    """``x`` itself, written to a buffer of its own: XLA's loop fusion inlines an elementwise
+    producer into each of its consumers and evaluates it once per element they write, so
+    an expensive value (a sine, a square root) broadcast into larger arrays, or read by
+    several of them, is computed many times over. A scatter is never inlined into its
+    consumers: copying ``x`` through one (at its own positions, into zeros) makes XLA
+    compute it once and read it. The value, its derivatives and its batching are those
+    of ``x``. Used for the sines and cosines of the poses (:func:`jaxballast._geometry.rotate`)
+    and the boundaries' poses (a vibration's sine, read by every contact with the boundary)."""
+    flat = x.reshape(-1)
+    at = jnp.arange(flat.shape[0])
+    once = jnp.zeros_like(flat).at[at].set(flat, unique_indices=True, indices_are_sorted=True)
+    return once.reshape(x.shape)

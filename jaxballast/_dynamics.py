@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._compile import computed_once
 from ._contacts import ContactState, detect, evaluate
 from ._forces import ContactForces, ContactList, add_to_pairs, body_loads, dashpots
 from ._scene import Scene
@@ -55,8 +56,8 @@ def _prescribed_poses(scene: Scene, t):
 def all_bodies(scene: Scene, t, q, v, tools: ToolState | None = None):
     """Grain and boundary poses and velocities stacked ``(bodies, 3)`` at time ``t`` (the
     tools' free degrees of freedom from ``tools``)."""
-    qb, vb = boundary_state(scene, t, tools)
-    return jnp.concatenate([q, qb.astype(q.dtype)]), jnp.concatenate([v, vb.astype(v.dtype)])
+    qb, vb = computed_once(jnp.stack(boundary_state(scene, t, tools)).astype(q.dtype))
+    return jnp.concatenate([q, qb]), jnp.concatenate([v, vb])
 
 
 def start_tools(scene: Scene, t, dtype=None) -> ToolState | None:

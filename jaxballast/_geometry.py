@@ -13,9 +13,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
+
+from ._compile import computed_once
 
 __all__ = [
     "Shapes",
@@ -315,13 +318,31 @@ def concat_shapes(a: Shapes, b: Shapes) -> Shapes:
     return Shapes(**{k: jnp.concatenate([getattr(a, k), getattr(b, k)]) for k in keys})
 
 
+@jax.custom_jvp
+def _cos_sin(phi):
+    """``(cos phi, sin phi)`` stacked, computed once (:func:`computed_once`)."""
+    return computed_once(jnp.stack([jnp.cos(phi), jnp.sin(phi)]))
+
+
+@_cos_sin.defjvp
+def _cos_sin_jvp(primals, tangents):
+    """The derivative from the value itself, ``(-sin phi, cos phi) dphi``: with the plain
+    rules, the tangent evaluated the sine and cosine a second time. Written in terms of
+    :func:`_cos_sin`, so it differentiates again (second derivatives, reverse mode)."""
+    (phi,), (dphi,) = primals, tangents
+    cs = _cos_sin(phi)
+    return cs, jnp.stack([-cs[1], cs[0]]) * dphi
+
+
 def rotate(phi: Float[Array, "..."], a: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
     """``R(phi) a`` for vectors ``a (..., 2)``, ``phi`` (rad) broadcast against ``a[..., 0]``.
 
     Written out elementwise: XLA on CPU sends a contraction this small (a batch of 2x2
     matrix-vector products) to a library kernel several times slower than the fused
-    arithmetic."""
-    c, s = jnp.cos(phi), jnp.sin(phi)
+    arithmetic. The cosine and sine are evaluated once per angle (:func:`computed_once`):
+    fused into their consumers, they were evaluated again for every element of every
+    array that reads them."""
+    c, s = _cos_sin(phi)
     x, y = a[..., 0], a[..., 1]
     return jnp.stack([c * x - s * y, s * x + c * y], -1)
 
