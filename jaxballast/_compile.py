@@ -12,6 +12,9 @@ takes 1.9 ms instead of 0.6 ms. Called on traced values (inside a run program, u
 their caller is, and so they are when called on concrete arrays inside another trace (a
 closure under ``jax.jit``): JAX allows compile options on top-level programs only. The run
 programs, whose step is evaluated thousands of times, keep XLA's defaults.
+
+Inside the run programs, :func:`computed_once` keeps XLA from evaluating an expensive value
+again in every array that reads it (the poses' sines and cosines, the boundaries' poses).
 """
 
 import functools
