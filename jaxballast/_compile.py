@@ -73,6 +73,8 @@ def computed_once(x: Array) -> Array:
     compute it once and read it. The value, its derivatives and its batching are those
     of ``x``. Used for the sines and cosines of the poses (:func:`jaxballast._geometry.rotate`)
     and the boundaries' poses (a vibration's sine, read by every contact with the boundary)."""
+    if not isinstance(x, jax.core.Tracer):  # a concrete value is computed once already
+        return x
     flat = x.reshape(-1)
     at = jnp.arange(flat.shape[0])
     once = jnp.zeros_like(flat).at[at].set(flat, unique_indices=True, indices_are_sorted=True)

@@ -39,6 +39,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -716,21 +717,28 @@ def load_checkpoint(path) -> Checkpoint:
     return load_tree(path, Checkpoint)
 
 
-def checkpoint_writer(path, every: float | None = None):
+def checkpoint_writer(path, every: float | None = None, wall: float = 10.0):
     """A callback for :func:`~jaxballast.simulate`'s ``on_chunk``: it writes the checkpoint
     to `path` (replacing the previous one, atomically) once model time has advanced by
-    `every` seconds (None: after every chunk) since the last write, and always on Ctrl-C
-    (the last completed chunk)."""
+    `every` seconds since the last write, and always on Ctrl-C (the last completed chunk).
+    With `every` None: after the first chunk, then once `wall` seconds (> 0) of wall-clock
+    time have passed since the last write, so that a kill loses at most about that much
+    work (a checkpoint after every chunk, about a second of work each, cost a 300-grain
+    compaction 4-5 % of its time). When a checkpoint is written does not change what a
+    resumed run computes: every checkpoint resumes to the uninterrupted run, bit for bit."""
     if every is not None and not (isinstance(every, (int, float)) and math.isfinite(every)
                                   and every > 0):  # fmt: skip
         raise ValueError(f"checkpoint_writer: every must be a time > 0 (s) or None; got {every!r}")
-    last = {"t": -math.inf}
+    if not (isinstance(wall, (int, float)) and math.isfinite(wall) and wall > 0):
+        raise ValueError(f"checkpoint_writer: wall must be a time > 0 (s); got {wall!r}")
+    last = {"t": -math.inf, "clock": -math.inf}
 
     def write(ckpt: Checkpoint):
-        t = float(ckpt.state.t)
+        t, now = float(ckpt.state.t), time.monotonic()
         interrupted = sys.exc_info()[0] is not None  # called from the Ctrl-C handler
-        if interrupted or every is None or t >= last["t"] + every:
+        due = now >= last["clock"] + wall if every is None else t >= last["t"] + every
+        if interrupted or due:
             save_checkpoint(path, ckpt, overwrite=True)
-            last["t"] = t
+            last["t"], last["clock"] = t, now
 
     return write

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compile import one_shot_filter_jit
 from ._timestep import DEFAULT_ACCURACY, step_for
 
 __all__ = ["main", "build_parser", "OUTPUTS", "MAX_STEPS"]
@@ -167,7 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--checkpoint-every", type=float, default=None, metavar="SECONDS",
         help="write a checkpoint to OUT.checkpoints/ once model time advances this much "
-        "(default: after every chunk, about a second of work); Ctrl-C leaves one too",
+        "(default: after the first chunk, then every 10 s of wall-clock time); Ctrl-C "
+        "leaves one too",
     )  # fmt: skip
     run.add_argument(
         "--resume", action="store_true",
@@ -704,10 +706,7 @@ def _series(run, initial) -> dict[str, np.ndarray]:
     keep = np.isfinite(np.asarray(sol.ts))
     columns = metrics.bed_columns(scene) if scene.container is not None else None
     grid = sol.series["local_porosity"].shape[1:] if "local_porosity" in sol.series else None
-    first = metrics.snapshot_series(
-        scene, initial.t, initial.q, initial.v, metrics.observed(scene, initial), columns, grid,
-        initial.tools,
-    )  # fmt: skip
+    first = _first_row(scene, initial, metrics.observed(scene, initial), columns, grid)
     out = {"t": np.concatenate([[float(initial.t)], np.asarray(sol.ts)[keep]])}
     for key, values in sol.series.items():
         both = np.concatenate([np.asarray(first[key])[None], np.asarray(values)[keep]])
@@ -721,6 +720,16 @@ def _series(run, initial) -> dict[str, np.ndarray]:
         else:
             out[key] = both
     return out
+
+
+@one_shot_filter_jit
+def _first_row(scene, initial, obs, columns, grid):
+    """The series' values at a stage's initial state, in one program (op by op, each of
+    their operations compiled a program of its own)."""
+    from . import metrics
+
+    t, q, v, tools = initial.t, initial.q, initial.v, initial.tools
+    return metrics.snapshot_series(scene, t, q, v, obs, columns, grid, tools)
 
 
 def _run_config(args, run, dt: float) -> dict:

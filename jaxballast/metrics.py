@@ -194,6 +194,18 @@ def _reactions(scene, q_all, cf: ContactForces):
     return body_loads(scene.n_bodies, q_all, cf)[scene.n_grains :]
 
 
+@one_shot_filter_jit
+def _reactions_of(scene, state: State, cf: ContactForces) -> Float[Array, "B 3"]:
+    """:func:`boundary_reactions` from given forces, in one program (op by op, its few
+    dozen operations each compiled a program of their own)."""
+    return _reactions(scene, bodies(scene, state)[0], cf)
+
+
+@one_shot_filter_jit
+def _observed_of(scene, state: State, cf: ContactForces) -> Observed:
+    return observe(scene, cf, _reactions(scene, bodies(scene, state)[0], cf))
+
+
 def _given(scene, state, cf) -> ContactForces:
     """The contact forces passed in (e.g. from :func:`contacts`, to reuse them across
     metrics), or those of ``state``."""
@@ -204,15 +216,13 @@ def boundary_reactions(scene, state: State, cf: ContactForces | None = None) -> 
     """Loads ``(Fx, Fy, Mz)`` the grains exert on each boundary body (N/m, N/m, N m/m);
     `cf` the contact forces of ``state`` if already computed (every contact metric takes
     them)."""
-    cf = _given(scene, state, cf)
-    return _reactions(scene, bodies(scene, state)[0], cf)
+    return _reactions_of(scene, state, _given(scene, state, cf))
 
 
 def observed(scene, state: State, cf: ContactForces | None = None) -> Observed:
     """The contact quantities of ``state`` (reactions, contact count, largest and mean force,
     coordination number) as the series of a solve record them."""
-    cf = _given(scene, state, cf)
-    return observe(scene, cf, _reactions(scene, bodies(scene, state)[0], cf))
+    return _observed_of(scene, state, _given(scene, state, cf))
 
 
 def coordination_number(scene, state: State, cf: ContactForces | None = None):

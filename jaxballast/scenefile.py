@@ -679,7 +679,8 @@ def run(
     """Run the stages of `scene_file` in order, each from the state the last left.
 
     With a `checkpoints` folder, each stage's run writes a checkpoint there once model time
-    has advanced by `every` s (None: after every chunk) and on Ctrl-C
+    has advanced by `every` s (None: after the first chunk, then every 10 s of wall-clock
+    time; :func:`jaxballast.checkpoint_writer`) and on Ctrl-C
     (``stage-K.partial.npz``), and each finished stage its result (``stage-K.done.npz``),
     beside the scene file's contents and `identity` (what else decides the results, e.g.
     the precision; ``scene.json``). With `resume`, finished stages are

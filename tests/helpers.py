@@ -156,7 +156,7 @@ def interrupt_run(monkeypatch, scene_file, folder, stop) -> None:
     real = _io.checkpoint_writer
 
     def interrupting(path, every=None):
-        write, calls = real(path, every), []
+        write, calls = real(path, every, wall=1e-9), []  # every chunk's checkpoint written
 
         def call(ckpt):
             write(ckpt)

@@ -243,6 +243,23 @@ def test_a_run_resumed_from_a_checkpoint_file_is_bit_identical(tmp_path):
         jb.simulate(scene, state, 0.05, 0.5 * DT, **CHECKED, resume=back)
     with pytest.raises(ValueError, match="every must be a time > 0"):
         jb.checkpoint_writer(path, every=0.0)
+    # by default: the first chunk's checkpoint, then one per `wall` seconds, and on Ctrl-C
+    late = tmp_path / "throttled.npz"
+    write = jb.checkpoint_writer(late, wall=3600.0)
+    write(marks[0])
+    write(marks[1])  # too soon after the first: not written
+    assert jb.load_checkpoint(late).done == 100
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt:  # the handler's call: written whatever the time
+        write(marks[2])
+    assert jb.load_checkpoint(late).done == 300
+    write = jb.checkpoint_writer(late, wall=1e-9)
+    write(marks[3])
+    write(marks[4])
+    assert jb.load_checkpoint(late).done == 500
+    with pytest.raises(ValueError, match="wall must be a time > 0"):
+        jb.checkpoint_writer(late, wall=0.0)
     with pytest.raises(ValueError, match="resume must be a Checkpoint"):
         jb.simulate(scene, state, 0.05, DT, **CHECKED, resume="run.ckpt.npz")
     path.write_bytes(path.read_bytes()[:100])
