@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._config import Params, PhysicsConfig
-from ._geometry import Shapes, rotate
+from ._geometry import Shapes, rotate, rotate_by, rotation
 
 __all__ = [
     "add_to_pairs",
@@ -58,9 +58,10 @@ def depth(qa, qb, rho_a, rho_b, e_b):
     offsets): numbers of a grain's size, not of the world coordinates, which in float32 round
     at about the depth of a resting contact a few metres from the origin."""
     r_a = rotate(qa[2], rho_a)
-    e = rotate(qb[2], e_b)
+    turn_b = rotation(qb[2])  # once for B's two vectors
+    e = rotate_by(turn_b, e_b)
     nu = _perp(e)
-    d = (qa[:2] - qb[:2]) + (r_a - rotate(qb[2], rho_b))
+    d = (qa[:2] - qb[:2]) + (r_a - rotate_by(turn_b, rho_b))
     return _dot(nu, d), (qa[:2] + r_a, e)
 
 

@@ -334,6 +334,19 @@ def _cos_sin_jvp(primals, tangents):
     return cs, jnp.stack([-cs[1], cs[0]]) * dphi
 
 
+def rotation(phi: Float[Array, "..."]) -> Float[Array, "2 ..."]:
+    """``(cos phi, sin phi)`` stacked, each computed once (see :func:`rotate`): for
+    :func:`rotate_by`, when several vectors turn by the same angles."""
+    return _cos_sin(phi)
+
+
+def rotate_by(cs: Float[Array, "2 ..."], a: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    """``R(phi) a`` from ``cs = rotation(phi)``, broadcast against ``a[..., 0]``."""
+    c, s = cs
+    x, y = a[..., 0], a[..., 1]
+    return jnp.stack([c * x - s * y, s * x + c * y], -1)
+
+
 def rotate(phi: Float[Array, "..."], a: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
     """``R(phi) a`` for vectors ``a (..., 2)``, ``phi`` (rad) broadcast against ``a[..., 0]``.
 
@@ -341,10 +354,9 @@ def rotate(phi: Float[Array, "..."], a: Float[Array, "... 2"]) -> Float[Array, "
     matrix-vector products) to a library kernel several times slower than the fused
     arithmetic. The cosine and sine are evaluated once per angle (:func:`computed_once`):
     fused into their consumers, they were evaluated again for every element of every
-    array that reads them."""
-    c, s = _cos_sin(phi)
-    x, y = a[..., 0], a[..., 1]
-    return jnp.stack([c * x - s * y, s * x + c * y], -1)
+    array that reads them. Several vectors turned by the same angles: :func:`rotation`
+    once, then :func:`rotate_by` (one buffer, not one per call)."""
+    return rotate_by(rotation(phi), a)
 
 
 def world_vertices(shapes: Shapes, q: Float[Array, "bodies 3"]) -> Float[Array, "bodies V 2"]:

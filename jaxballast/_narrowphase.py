@@ -87,7 +87,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._buffers import nonzero
 from ._config import PhysicsConfig
-from ._geometry import Shapes, rotate
+from ._geometry import Shapes, rotate_by, rotation
 
 __all__ = [
     "WorldShapes", "to_world", "VertexHits", "vertex_hits", "pair_hits", "bounding_boxes",
@@ -129,7 +129,8 @@ class WorldShapes(eqx.Module):
 
 def to_world(shapes: Shapes, q: Float[Array, "bodies 3"]) -> WorldShapes:
     """Rotate and translate the vertex tables of every body to poses ``q = (x, y, phi)``."""
-    turn = lambda a: rotate(q[:, 2, None], a)
+    cs = rotation(q[:, 2, None])  # one (cos, sin) buffer for the four tables
+    turn = lambda a: rotate_by(cs, a)
     e = turn(shapes.e)
     r = turn(shapes.rho)
     return WorldShapes(
