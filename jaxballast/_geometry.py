@@ -319,25 +319,20 @@ def concat_shapes(a: Shapes, b: Shapes) -> Shapes:
 
 
 @jax.custom_jvp
-def _cos_sin(phi):
-    """``(cos phi, sin phi)`` stacked, computed once (:func:`computed_once`)."""
+def rotation(phi: Float[Array, "..."]) -> Float[Array, "2 ..."]:
+    """``(cos phi, sin phi)`` stacked, computed once (:func:`computed_once`; see
+    :func:`rotate`): for :func:`rotate_by`, when several vectors turn by the same angles."""
     return computed_once(jnp.stack([jnp.cos(phi), jnp.sin(phi)]))
 
 
-@_cos_sin.defjvp
-def _cos_sin_jvp(primals, tangents):
+@rotation.defjvp
+def _rotation_jvp(primals, tangents):
     """The derivative from the value itself, ``(-sin phi, cos phi) dphi``: with the plain
     rules, the tangent evaluated the sine and cosine a second time. Written in terms of
-    :func:`_cos_sin`, so it differentiates again (second derivatives, reverse mode)."""
+    :func:`rotation`, so it differentiates again (second derivatives, reverse mode)."""
     (phi,), (dphi,) = primals, tangents
-    cs = _cos_sin(phi)
+    cs = rotation(phi)
     return cs, jnp.stack([-cs[1], cs[0]]) * dphi
-
-
-def rotation(phi: Float[Array, "..."]) -> Float[Array, "2 ..."]:
-    """``(cos phi, sin phi)`` stacked, each computed once (see :func:`rotate`): for
-    :func:`rotate_by`, when several vectors turn by the same angles."""
-    return _cos_sin(phi)
 
 
 def rotate_by(cs: Float[Array, "2 ..."], a: Float[Array, "... 2"]) -> Float[Array, "... 2"]:

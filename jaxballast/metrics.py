@@ -203,7 +203,7 @@ def _reactions_of(scene, state: State, cf: ContactForces) -> Float[Array, "B 3"]
 
 @one_shot_filter_jit
 def _observed_of(scene, state: State, cf: ContactForces) -> Observed:
-    return observe(scene, cf, _reactions(scene, bodies(scene, state)[0], cf))
+    return observe(scene, cf, _reactions_of(scene, state, cf))
 
 
 def _given(scene, state, cf) -> ContactForces:
